@@ -1,0 +1,220 @@
+"""Preprocessing cache: vectorized scenes written once as compressed numpy shards.
+
+Layout of one cache (a folder `<cache_dir>/<key>/`):
+  shard-00000.npz ...  `np.savez_compressed`, up to `shard_size` scenes each; scene j of a
+                       shard is stored as members "<j>.<field>" so one scene can be read
+                       without decompressing the others
+  manifest.json        written last; a folder without it is an unfinished build
+Every file is written to a temporary name and moved into place with `os.replace`, so a
+killed build never leaves a truncated shard under a final name.
+The key hashes the format, the source path(s) (absolute, with size and mtime of each),
+the reader and vectorizer options and `CACHE_VERSION`.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import hashlib
+import importlib
+import json
+import os
+import threading
+import warnings
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence, Union
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from adapt_jax.data.scene import DataError
+from adapt_jax.data.vectorize import VectorizedScene
+
+CACHE_VERSION = 1
+MANIFEST = "manifest.json"
+PathLike = Union[str, os.PathLike]
+
+_FIELDS = [f.name for f in dataclasses.fields(VectorizedScene)]
+
+
+def _scene_arrays(vs: VectorizedScene, j: int) -> dict[str, np.ndarray]:
+    return {f"{j}.{name}": np.asarray(getattr(vs, name)) for name in _FIELDS}
+
+
+def _scene_from(npz: Any, j: int) -> VectorizedScene:
+    values = {name: npz[f"{j}.{name}"] for name in _FIELDS}
+    for name in ("scenario_id", "source"):
+        values[name] = str(values[name])
+    values["rotation"] = float(values["rotation"])
+    values["has_focal"] = bool(values["has_focal"])
+    return VectorizedScene(**values)
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def cache_key(sources: Sequence[PathLike], options: Mapping[str, Any]) -> str:
+    """16 hex digits identifying the sources (path, size, mtime) and options."""
+    described = []
+    for p in sources:
+        p = Path(p).resolve()
+        st = p.stat() if p.exists() else None
+        described.append([str(p), st.st_size if st else None, st.st_mtime_ns if st else None])
+    blob = json.dumps(dict(version=CACHE_VERSION, sources=described, options=options), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+class SceneCache(Sequence[VectorizedScene]):
+    """A finished cache folder: random access (`cache[i]`) and sequential iteration.
+    Keeps up to `max_open` shards open; safe to read from several threads."""
+
+    def __init__(self, root: PathLike, max_open: int = 4):
+        self.root = Path(root)
+        manifest = self.root / MANIFEST
+        if not manifest.exists():
+            raise DataError(self.root, "not a finished scene cache (no manifest.json)")
+        try:
+            self.manifest = json.loads(manifest.read_text())
+        except (OSError, ValueError) as e:
+            raise DataError(manifest, f"unreadable cache manifest: {e}") from None
+        if self.manifest.get("version") != CACHE_VERSION:
+            raise DataError(manifest, f"cache version {self.manifest.get('version')}, expected {CACHE_VERSION}")
+        self.shards: list[dict] = self.manifest["shards"]
+        self._starts = np.cumsum([0] + [s["count"] for s in self.shards])  # (S+1,)
+        self._open: collections.OrderedDict[int, Any] = collections.OrderedDict()
+        self._max_open = max(1, max_open)
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def _shard(self, s: int):
+        npz = self._open.get(s)
+        if npz is None:
+            path = self.root / self.shards[s]["file"]
+            try:
+                npz = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise DataError(path, f"unreadable cache shard: {e}") from None
+            self._open[s] = npz
+            while len(self._open) > self._max_open:
+                self._open.popitem(last=False)[1].close()
+        self._open.move_to_end(s)
+        return npz
+
+    def __getitem__(self, i: int) -> VectorizedScene:  # type: ignore[override]
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"scene {i} outside a cache of {n}")
+        i %= n
+        s = int(np.searchsorted(self._starts, i, side="right") - 1)
+        with self._lock:
+            return _scene_from(self._shard(s), int(i - self._starts[s]))
+
+    def __iter__(self) -> Iterator[VectorizedScene]:
+        for s, shard in enumerate(self.shards):
+            for j in range(shard["count"]):
+                with self._lock:
+                    vs = _scene_from(self._shard(s), j)
+                yield vs
+
+    def close(self) -> None:
+        with self._lock:
+            while self._open:
+                self._open.popitem()[1].close()
+
+
+def write_cache(
+    scenes: Iterable[VectorizedScene],
+    root: PathLike,
+    shard_size: int = 512,
+    progress: bool = True,
+    total: Optional[int] = None,
+    info: Optional[Mapping[str, Any]] = None,
+) -> SceneCache:
+    """Writes `scenes` into cache folder `root` (shards, then the manifest) and opens it.
+    `info` is stored in the manifest (e.g. sources, options, failure counts)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / MANIFEST).unlink(missing_ok=True)  # the folder is unfinished until the end
+    shards: list[dict] = []
+    pending: list[VectorizedScene] = []
+
+    def flush() -> None:
+        arrays: dict[str, np.ndarray] = {}
+        for j, vs in enumerate(pending):
+            arrays.update(_scene_arrays(vs, j))
+        name = f"shard-{len(shards):05d}.npz"
+        _write_atomic(root / name, lambda f: np.savez_compressed(f, **arrays))
+        shards.append(dict(file=name, count=len(pending)))
+        pending.clear()
+
+    with tqdm(scenes, total=total, unit="scene", desc=f"caching {root.name}", disable=not progress) as bar:
+        for vs in bar:
+            pending.append(vs)
+            if len(pending) == shard_size:
+                flush()
+    if pending:
+        flush()
+    manifest = dict(info or {}, version=CACHE_VERSION, shard_size=shard_size, shards=shards,
+                    num_scenes=sum(s["count"] for s in shards))
+    _write_atomic(root / MANIFEST, lambda f: f.write(json.dumps(manifest, indent=1, default=str).encode()))
+    return SceneCache(root)
+
+
+def cached(
+    format: str,
+    path: Union[PathLike, Sequence[PathLike], None],
+    cache_dir: PathLike,
+    *,
+    load_options: Optional[Mapping[str, Any]] = None,
+    vectorize_options: Optional[Mapping[str, Any]] = None,
+    extra_focals: bool = False,
+    shard_size: int = 512,
+    progress: bool = True,
+    rebuild: bool = False,
+) -> SceneCache:
+    """The cache of `adapt_jax.data.load(format, path, **load_options)` vectorized with
+    `vectorize(scene, **vectorize_options)`, built on first use and reused afterwards (a
+    later call or epoch reads the shards; no XML/CSV/parquet is parsed again).
+    `extra_focals`: also store each scene re-normalized on every `extra_focal_indices`
+    agent (the extended-data recipe). Scenes that cannot be vectorized are warned about,
+    skipped and counted in the manifest ("failures")."""
+    from adapt_jax.data.augment import extra_focal_indices
+    from adapt_jax.data.vectorize import vectorize
+
+    data = importlib.import_module("adapt_jax.data")
+    paths: list = [] if path is None else [path] if isinstance(path, (str, os.PathLike)) else list(path)
+    load_options, vectorize_options = dict(load_options or {}), dict(vectorize_options or {})
+    options = dict(format=format, load=load_options, vectorize=vectorize_options, extra_focals=extra_focals)
+    root = Path(cache_dir) / f"{format}-{cache_key(paths, options)}"
+    if not rebuild and (root / MANIFEST).exists():
+        return SceneCache(root)
+
+    info: dict[str, Any] = dict(sources=[str(p) for p in paths], options=options, failures=0)
+
+    def scenes() -> Iterator[VectorizedScene]:
+        for src in paths or [None]:
+            for scene in data.load(format, src, **load_options):
+                focals = [None] + (extra_focal_indices(scene) if extra_focals else [])
+                for j in focals:
+                    try:
+                        yield vectorize(scene, focal=j, **vectorize_options)
+                    except DataError as e:
+                        info["failures"] += 1
+                        warnings.warn(f"skipped in cache: {e}", stacklevel=2)
+
+    # `info` is read after the scenes are consumed, so the manifest counts the failures.
+    cache = write_cache(scenes(), root, shard_size=shard_size, progress=progress, info=info)
+    if info["failures"]:
+        warnings.warn(f"{info['failures']} scene(s) could not be vectorized for cache {root}", stacklevel=2)
+    return cache

@@ -1,0 +1,37 @@
+"""VectorNet polyline subgraph: vectors of one polyline → one 128-wide polyline feature.
+
+Each of the 3 layers maps every vector to 64 features (MLP(128→64)), max-pools them over
+the polyline's real vectors (clamped below at 0), and appends the pooled feature to every
+vector (→128). The polyline feature is the max over real vectors of the last layer's output.
+A polyline without real vectors (a padded slot) gets the zero feature.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from adapt_jax.model.mlp import MLP
+
+
+def masked_max(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Max over axis -2 of x (..., V, D) where mask (..., V) holds; -inf where none does."""
+    return jnp.max(jnp.where(mask[..., None], x, -jnp.inf), axis=-2)
+
+
+class PolylineSubgraph(nn.Module):
+    hidden: int = 128
+    depth: int = 3
+
+    def setup(self):
+        self.layers = [MLP(self.hidden // 2) for _ in range(self.depth)]
+
+    def __call__(self, vectors: jax.Array, mask: jax.Array) -> jax.Array:
+        """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden)."""
+        h = vectors
+        for layer in self.layers:
+            h = layer(h)  # (..., P, V, hidden/2)
+            pooled = jnp.maximum(masked_max(h, mask), 0.0)  # (..., P, hidden/2)
+            h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], axis=-1)
+        has_vector = jnp.any(mask, axis=-1, keepdims=True)  # (..., P, 1)
+        return jnp.where(has_vector, masked_max(h, mask), 0.0)
