@@ -52,7 +52,8 @@ def plot_scenes(scenes, path: str, cols: int = 4) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-n", "--num-scenes", type=int, default=10000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--plot", help="write a PNG of the first scenes here")
@@ -61,12 +62,13 @@ def main() -> None:
     args = ap.parse_args()
     opts = {"layouts": tuple(args.layout)} if args.layout else {}
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scenes = synthetic.generate(args.num_scenes, seed=args.seed, **opts)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     agents = np.array([s.num_agents for s in scenes])
     lanes = np.array([len(s.lanes) for s in scenes])
-    print(f"generate({args.num_scenes}): {dt:.2f} s, {args.num_scenes / dt:.0f} scenes/s; "
+    print(f"generate({args.num_scenes}): {dt:.2f} s wall ({cpu:.2f} s CPU), "
+          f"{args.num_scenes / dt:.0f} scenes/s; "
           f"agents/scene {agents.mean():.1f} (min {agents.min()}, max {agents.max()}), "
           f"lane segments/scene {lanes.mean():.1f}")
     if args.plot:

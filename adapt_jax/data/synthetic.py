@@ -43,13 +43,15 @@ __all__ = ["LAYOUTS", "DT", "load", "generate"]
 DT = 0.1  # s, 10 Hz
 LAYOUTS = ("four_way", "t_junction", "roundabout", "merge")
 
-_DS = 0.5  # m, route resampling step
+_DS = 2.0  # m, sampling step of the curve speed limit along a route
 _A_LAT = 2.5  # m/s^2, reference lateral acceleration for curve speeds
 _B_CURVE = 2.0  # m/s^2, reference deceleration when slowing for a curve
 _MAX_DECEL = 9.0  # m/s^2
 _NEAR_TIME = 4.0  # s, time-to-entry under which a vehicle counts as approaching
 _NEAR_DIST = 12.0  # m, ... or distance to entry
-_MAX_ATTEMPTS = 20
+_MAX_ATTEMPTS = 20  # draws per scene index before giving up
+_STRICT_ATTEMPTS = 8  # draws that insist on a fully observed focal agent
+_BRANCH_U = 3.0  # m: a vehicle entering a branching lane still blocks the shared start
 
 # Yield-lane control types (simulation only; the exposed attribute is has_traffic_control).
 _CTRL_NONE, _CTRL_STOP, _CTRL_YIELD = 0, 1, 2
@@ -60,21 +62,12 @@ _CONF_WHOLE, _CONF_TAIL = 1, 2  # anywhere on c' / close to the end of c'
 # --------------------------------------------------------------------------- geometry
 
 
-def _unit(a: float) -> np.ndarray:
-    return np.array([math.cos(a), math.sin(a)])
-
-
-def _right(d: np.ndarray) -> np.ndarray:
-    """d rotated by -90 degrees (the right-hand side when heading d)."""
-    return np.array([d[1], -d[0]])
-
-
 def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _line(p0, p1) -> np.ndarray:
-    return np.stack([np.asarray(p0, float), np.asarray(p1, float)])
+    return np.array([p0, p1], dtype=float)
 
 
 _BEZ_T = np.linspace(0.0, 1.0, 24)
@@ -82,16 +75,25 @@ _BEZ_W = np.stack([(1 - _BEZ_T) ** 3, 3 * (1 - _BEZ_T) ** 2 * _BEZ_T,
                    3 * (1 - _BEZ_T) * _BEZ_T**2, _BEZ_T**3], axis=1)  # (24, 4)
 
 
+def _curves(p0: np.ndarray, h0: np.ndarray, p3: np.ndarray, h3: np.ndarray) -> np.ndarray:
+    """Cubic Beziers from p0 (C, 2) heading h0 (C,) to p3 heading h3 -> (C, 24, 2). The
+    handles are sized so a circular turn is matched (1/3 of the chord for a straight or an
+    S-curve)."""
+    phi = np.abs(_wrap(h3 - h0))
+    chord = np.hypot(*(p3 - p0).T)
+    f = np.where(phi < 1e-3, 1.0 / 3.0,
+                 (4.0 / 3.0) * np.tan(phi / 4) / (2 * np.sin(np.maximum(phi, 1e-3) / 2)))
+    h = (chord * f)[:, None]
+    u0 = np.stack([np.cos(h0), np.sin(h0)], axis=1)
+    u3 = np.stack([np.cos(h3), np.sin(h3)], axis=1)
+    ctrl = np.stack([p0, p0 + h * u0, p3 - h * u3, p3], axis=1)  # (C, 4, 2)
+    return np.einsum("tk,ckd->ctd", _BEZ_W, ctrl)
+
+
 def _curve(p0, h0: float, p3, h3: float) -> np.ndarray:
-    """Cubic Bezier (24, 2) from p0 heading h0 to p3 heading h3, with handles sized so a
-    circular turn is matched (1/3 of the chord for an S-curve or a straight)."""
-    p0, p3 = np.asarray(p0, float), np.asarray(p3, float)
-    phi = abs(float(_wrap(h3 - h0)))
-    chord = float(np.hypot(*(p3 - p0)))
-    f = 1.0 / 3.0 if phi < 1e-3 else (4.0 / 3.0) * math.tan(phi / 4) / (2 * math.sin(phi / 2))
-    h = chord * f
-    ctrl = np.stack([p0, p0 + h * _unit(h0), p3 - h * _unit(h3), p3])
-    return _BEZ_W @ ctrl
+    """One cubic Bezier (24, 2) from p0 heading h0 to p3 heading h3 (see `_curves`)."""
+    return _curves(np.array([p0], float), np.array([h0], float), np.array([p3], float),
+                   np.array([h3], float))[0]
 
 
 def _arc(center, radius: float, a0: float, a1: float) -> np.ndarray:
@@ -99,17 +101,6 @@ def _arc(center, radius: float, a0: float, a1: float) -> np.ndarray:
     n = max(3, int(math.ceil(radius * (a1 - a0))) + 1)
     a = np.linspace(a0, a1, n)
     return np.asarray(center, float) + radius * np.stack([np.cos(a), np.sin(a)], axis=1)
-
-
-def _length(p: np.ndarray) -> float:
-    return float(np.hypot(*np.diff(p, axis=0).T).sum())
-
-
-def _resample(p: np.ndarray, n: int) -> np.ndarray:
-    """n points equally spaced in arc length along polyline p (P, 2)."""
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
-    t = np.linspace(0.0, cum[-1], n)
-    return np.stack([np.interp(t, cum, p[:, 0]), np.interp(t, cum, p[:, 1])], axis=1)
 
 
 # --------------------------------------------------------------------------- lane graphs
@@ -129,7 +120,7 @@ class _Layout:
     route_weight: list  # relative choice weight of each route among those of its source
     sources: dict  # first lane -> (spawn weight, is_approach)
     yield_ctrl: dict  # lane -> _CTRL_*: vehicles entering this lane check conflicts
-    conflicts: list  # (yield lane, other lane, _CONF_*)
+    conflicts: list  # (yield lane(s), other lane(s), _CONF_*): ints or index arrays
     v0_range: tuple
 
     def add(self, pts, control=TRAFFIC_CONTROL_NO, turn=TURN_NONE, inter=INTERSECTION_NO) -> int:
@@ -152,51 +143,50 @@ def _new_layout(name: str, v0_range: tuple) -> _Layout:
     return _Layout(name, [], [], [], [], [], [], [], {}, {}, [], v0_range)
 
 
-def _turn_of(h0: float, h3: float) -> int:
-    phi = float(_wrap(h3 - h0))
-    return TURN_LEFT if phi > 0.5 else TURN_RIGHT if phi < -0.5 else TURN_NONE
-
-
 def _junction(rng: np.random.Generator, name: str, angles: np.ndarray, ctrl: list) -> _Layout:
     """Arms at `angles` (outward directions) around a junction box; one lane each way per
     arm, a connector for every (in-arm, out-arm) pair except U-turns. ctrl[k] is the
     control of in-arm k."""
     lay = _new_layout(name, (7.0, 14.0))
+    n = len(angles)
     w = rng.uniform(3.2, 3.8)
     rj = rng.uniform(8.0, 12.0)
-    arm = rng.uniform(55.0, 85.0, len(angles))
-    d = [_unit(a) for a in angles]
+    arm = rng.uniform(45.0, 75.0, n)[:, None]
+    d = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (n, 2) outward
+    off = np.stack([d[:, 1], -d[:, 0]], axis=1) * (w / 2)  # right of outward
+    in_far, in_end = d * (rj + arm) - off, d * rj - off  # inbound lanes (n, 2) each
+    out_start, out_far = d * rj + off, d * (rj + arm) + off
     inbound, outbound = [], []
-    for k, dk in enumerate(d):
-        off = _right(dk) * (w / 2)
+    for k in range(n):
         c = TRAFFIC_CONTROL_YES if ctrl[k] != _CTRL_NONE else TRAFFIC_CONTROL_NO
-        inbound.append(lay.add(_line(dk * (rj + arm[k]) - off, dk * rj - off), control=c))
-        outbound.append(lay.add(_line(dk * rj + off, dk * (rj + arm[k]) + off)))
-    conn, origin = [], []
-    for a in range(len(d)):
-        for b in range(len(d)):
-            if a == b:
-                continue
-            h0, h3 = float(angles[a] + np.pi), float(angles[b])
-            turn = _turn_of(h0, h3)
-            c = lay.add(_curve(lay.lanes[inbound[a]][-1], h0, lay.lanes[outbound[b]][0], h3),
-                        turn=turn, inter=INTERSECTION_YES)
-            lay.route([inbound[a], c, outbound[b]])
-            lay.yield_ctrl[c] = ctrl[a]
-            conn.append(c)
-            origin.append((a, b))
+        inbound.append(lay.add(np.stack([in_far[k], in_end[k]]), control=c))
+        outbound.append(lay.add(np.stack([out_start[k], out_far[k]])))
+    src, dst = [a.ravel() for a in np.nonzero(~np.eye(n, dtype=bool))]  # no U-turns
+    h0, h3 = angles[src] + np.pi, angles[dst]
+    curves = _curves(in_end[src], h0, out_start[dst], h3)  # (C, 24, 2)
+    phi = _wrap(h3 - h0)
+    turns = np.where(phi > 0.5, TURN_LEFT, np.where(phi < -0.5, TURN_RIGHT, TURN_NONE)).tolist()
+    conn = []
+    for i, (a, b) in enumerate(zip(src.tolist(), dst.tolist())):
+        c = lay.add(curves[i], turn=turns[i], inter=INTERSECTION_YES)
+        lay.route([inbound[a], c, outbound[b]])
+        lay.yield_ctrl[c] = ctrl[a]
+        conn.append(c)
+    for a in range(n):
         lay.sources[inbound[a]] = (1.0, True)
     for b in outbound:  # vehicles that already went through
         lay.route([b])
         lay.sources[b] = (0.25, False)
-    # Connectors conflict when they merge into the same exit or their paths cross.
-    pts = np.stack([lay.lanes[c] for c in conn])  # (C, 24, 2)
-    dist = np.hypot(*(pts[:, None, :, None] - pts[None, :, None, :]).transpose(4, 0, 1, 2, 3))
-    close = dist.min(axis=(2, 3)) < 0.75 * w
-    for i, ci in enumerate(conn):
-        for j, cj in enumerate(conn):
-            if origin[i][0] != origin[j][0] and (close[i, j] or origin[i][1] == origin[j][1]):
-                lay.conflicts.append((ci, cj, _CONF_WHOLE))
+    # Connectors from different arms conflict when they merge into one exit or cross.
+    C = len(conn)
+    sub = curves[:, ::2].reshape(-1, 2)  # (C * 12, 2)
+    sq = (sub * sub).sum(1)
+    d2 = (sq[:, None] + sq[None, :] - 2 * sub @ sub.T).reshape(C, 12, C, 12)
+    close = d2.min(3).min(1) < (0.75 * w) ** 2
+    conf = (src[:, None] != src[None, :]) & (close | (dst[:, None] == dst[None, :]))
+    i, j = np.nonzero(conf)
+    ci = np.asarray(conn)
+    lay.conflicts.append((ci[i], ci[j], _CONF_WHOLE))
     return lay
 
 
@@ -224,23 +214,26 @@ def _roundabout(rng: np.random.Generator) -> _Layout:
     rad = rng.uniform(11.0, 18.0)
     ext = rng.uniform(8.0, 12.0)  # approach ends this far outside the ring
     beta = (w / 2 + rng.uniform(2.5, 4.0)) / rad  # entry / exit points at phi +- beta
-    arm = rng.uniform(50.0, 80.0, n)
+    arm = rng.uniform(45.0, 70.0, n)
     app, ex, ent, exc, ring_a, ring_b = [], [], [], [], [], []
+    d = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (n, 2) outward
+    off = np.stack([d[:, 1], -d[:, 0]], axis=1) * (w / 2)
+    app_end, ex_start = d * (rad + ext) - off, d * (rad + ext) + off
+    far = d * (rad + ext + arm[:, None])
     for k in range(n):
-        dk = _unit(phi[k])
-        off = _right(dk) * (w / 2)
-        app.append(lay.add(_line(dk * (rad + ext + arm[k]) - off, dk * (rad + ext) - off),
-                           control=TRAFFIC_CONTROL_YES))
-        ex.append(lay.add(_line(dk * (rad + ext) + off, dk * (rad + ext + arm[k]) + off)))
+        app.append(lay.add(np.stack([far[k] - off[k], app_end[k]]), control=TRAFFIC_CONTROL_YES))
+        ex.append(lay.add(np.stack([ex_start[k], far[k] + off[k]])))
+    a_in, a_out = phi + beta, phi - beta  # where entries merge / exits leave the ring
+    p_in = rad * np.stack([np.cos(a_in), np.sin(a_in)], axis=1)
+    p_out = rad * np.stack([np.cos(a_out), np.sin(a_out)], axis=1)
+    curves = _curves(np.concatenate([app_end, p_out]),  # entries, then exits
+                     np.concatenate([phi + np.pi, a_out + np.pi / 2]),
+                     np.concatenate([p_in, ex_start]),
+                     np.concatenate([a_in + np.pi / 2, phi]))
     for k in range(n):
-        a_in, a_out = phi[k] + beta, phi[k] - beta
-        ent.append(lay.add(_curve(lay.lanes[app[k]][-1], phi[k] + np.pi,
-                                  rad * _unit(a_in), a_in + np.pi / 2),
-                           turn=TURN_RIGHT, inter=INTERSECTION_YES))
-        exc.append(lay.add(_curve(rad * _unit(a_out), a_out + np.pi / 2,
-                                  lay.lanes[ex[k]][0], phi[k]),
-                           turn=TURN_RIGHT, inter=INTERSECTION_YES))
-        ring_a.append(lay.add(_arc((0, 0), rad, a_out, a_in), inter=INTERSECTION_YES))
+        ent.append(lay.add(curves[k], turn=TURN_RIGHT, inter=INTERSECTION_YES))
+        exc.append(lay.add(curves[n + k], turn=TURN_RIGHT, inter=INTERSECTION_YES))
+        ring_a.append(lay.add(_arc((0, 0), rad, a_out[k], a_in[k]), inter=INTERSECTION_YES))
     for k in range(n):
         a1 = phi[(k + 1) % n] - beta + (2 * np.pi if k == n - 1 else 0.0)
         ring_b.append(lay.add(_arc((0, 0), rad, phi[k] + beta, a1), inter=INTERSECTION_YES))
@@ -320,13 +313,22 @@ class _Spec:
     layout: _Layout
     rng: np.random.Generator
     lane_len: np.ndarray  # (NL,)
+    lane_cum: list  # NL arrays (P_l,): arc length at each centerline point
     # per route (R routes)
-    route_pts: list  # R arrays (P_r, 2), resampled every _DS metres
-    route_theta: list  # R arrays (P_r,) unwrapped tangent angle
-    route_vlim2: list  # R arrays (P_r,) squared curve speed limit at reference comfort
+    route_xy: np.ndarray  # (Q, 2) dense route polylines, end to end
+    route_cum: np.ndarray  # (Q,) their arc length, shifted by route_sep[r] for route r
+    route_sep: np.ndarray  # (R,)
+    route_last: np.ndarray  # (R,) index of each route's last point in route_xy
+    route_vlim2: np.ndarray  # (P,) squared curve speed limit every _DS m, routes end to end
+    route_base: np.ndarray  # (R,) first sample of each route in route_vlim2
+    route_n: np.ndarray  # (R,) number of samples of each route
     route_len: np.ndarray  # (R,)
+    route_lanes: np.ndarray  # (R, K) lane ids, padded with the dummy lane NL
+    route_starts: np.ndarray  # (R, K) route offset of each lane's start, inf padded
+    route_lane_len: np.ndarray  # (R, K) inf padded
     offs: np.ndarray  # (R, NL+1) route offset of a lane (or a sibling lane), NaN if none
-    ulim: np.ndarray  # (R, NL+1) a vehicle on that lane counts only while its u <= ulim
+    branch: np.ndarray  # (R, NL+1) bool: a lane branching off the route (counts only while
+    #                     a vehicle on it is within _BRANCH_U of its start)
     yl: np.ndarray  # (R,) yield lane, NL (dummy) if none
     ystart: np.ndarray  # (R,) route offset where the yield lane starts (inf if none)
     yctrl: np.ndarray  # (R,)
@@ -337,37 +339,76 @@ class _Spec:
     veh: dict
 
 
-def _route_geometry(lanes: list, lane_len: np.ndarray, route: list):
-    """Resampled points, tangent angle and squared curve-speed limit of one route."""
-    pts = np.concatenate([lanes[route[0]]] + [lanes[l][1:] for l in route[1:]])
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
-    cum = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
-    total = float(lane_len[route].sum())
-    cum *= total / cum[-1]  # exact agreement with the lane offsets
-    n = int(math.ceil(total / _DS)) + 1
-    grid = np.arange(n) * _DS
-    rp = np.stack([np.interp(grid, cum, pts[:, 0]), np.interp(grid, cum, pts[:, 1])], axis=1)
-    d = np.diff(rp, axis=0)
-    ok = np.hypot(d[:, 0], d[:, 1]) > 1e-6
-    d = d[np.maximum.accumulate(np.where(ok, np.arange(len(d)), 0))]  # no zero segments
-    th = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    theta = np.concatenate([th[:1], 0.5 * (th[1:] + th[:-1]), th[-1:]])  # at points
-    # curvature, smoothed over ~4 m
-    kappa = np.abs(np.gradient(theta, _DS))
-    win = 9
-    c = np.concatenate([[0.0], np.cumsum(np.pad(kappa, win // 2, mode="edge"))])
-    kappa = (c[win:] - c[:-win]) / win
-    vc2 = _A_LAT / np.maximum(kappa, 1e-4)
-    # braking ahead of a curve: vlim(s)^2 = min_{m>=s} vc(m)^2 + 2 b (s_m - s)
-    q = vc2 + 2 * _B_CURVE * grid
-    vlim2 = np.minimum.accumulate(q[::-1])[::-1] - 2 * _B_CURVE * grid
-    return rp, theta, np.maximum(vlim2, 4.0), total
+def _flat_resample(pieces_xy: list, pieces_cum: list, owner: list, totals: np.ndarray,
+                   n: np.ndarray, spacing: np.ndarray):
+    """Resamples several polylines in one np.interp call. Polyline r is the concatenation
+    of the pieces (points, arc length along r) whose owner is r, in order; its samples are
+    at min(k * spacing[r], totals[r]), k = 0..n[r]-1. Returns the (sum(n), 2) samples
+    (polylines one after another), and the dense polylines laid end to end: points (Q, 2),
+    arc length (Q,) shifted by sep[r] for polyline r, and sep (R,)."""
+    sep = np.arange(len(totals)) * (float(totals.max()) + 10.0)  # keeps polylines apart
+    xy = np.concatenate(pieces_xy)
+    cum = np.concatenate([c + sep[o] for c, o in zip(pieces_cum, owner)])
+    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+    rid = np.repeat(np.arange(len(n)), n)
+    k = np.arange(int(n.sum())) - starts[rid]
+    grid = np.minimum(k * spacing[rid], totals[rid]) + sep[rid]
+    out = np.stack([np.interp(grid, cum, xy[:, 0]), np.interp(grid, cum, xy[:, 1])], axis=1)
+    return out, xy, cum, sep
+
+
+def _routes_geometry(lanes: list, lane_cum: list, lane_len: np.ndarray, routes: list):
+    """All routes of a scene laid end to end.
+
+    Returns (1) the dense route polylines: points (Q, 2), arc length (Q,) shifted by sep[r]
+    for route r, sep (R,) and the index of each route's last point (R,); (2) the squared
+    curve speed limit at reference comfort, sampled every _DS metres: vlim2 (P,), with
+    base (R,) the first sample of each route and n (R,) its number of samples; (3) total
+    (R,) the route lengths (exactly the sums of their lane lengths)."""
+    R = len(routes)
+    llen = lane_len.tolist()
+    xy_p, cum_p, owner, total = [], [], [], []
+    for r, route in enumerate(routes):
+        off = 0.0
+        for k, lane in enumerate(route):
+            xy_p.append(lanes[lane][1 if k else 0 :])  # consecutive lanes share a point
+            cum_p.append(lane_cum[lane][1 if k else 0 :] + off)
+            owner.append(r)
+            off += llen[lane]
+        total.append(off)
+    total = np.array(total)
+    n = np.ceil(total / _DS).astype(np.int64) + 1
+    base = np.concatenate([[0], np.cumsum(n)[:-1]])
+    pts, dense_xy, dense_cum, sep = _flat_resample(xy_p, cum_p, owner, total, n,
+                                                   np.full(R, _DS))
+    P = len(pts)
+    rid = np.repeat(np.arange(R), n)
+    i = np.arange(P)
+    first, last = base[rid], (base + n - 1)[rid]
+    # direction of the segment ahead of each sample (the last one: the segment behind)
+    d = np.diff(pts, axis=0, append=pts[-1:])
+    d = d[np.where(i < last, i, i - 1)]
+    t = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    # curvature |d heading / ds| ~ |t(i-1) x t(i+1)| / (2 ds), then a 3-sample mean
+    lo, hi = np.maximum(i - 1, first), np.minimum(i + 1, last)
+    t0, t1 = t[lo], t[hi]
+    kappa = np.abs(t0[:, 0] * t1[:, 1] - t0[:, 1] * t1[:, 0]) / (np.maximum(hi - lo, 1) * _DS)
+    kappa = (kappa[lo] + kappa + kappa[hi]) / 3.0
+    vc2 = _A_LAT / np.maximum(kappa, _A_LAT / 1e4)
+    # braking ahead of a curve: vlim(s)^2 = min_{m>=s} vc(m)^2 + 2 b (s_m - s), per route
+    # (later routes are lifted by 1e6 per route so the running minimum never crosses)
+    lift = rid * 1e6
+    s_k = (i - first) * _DS
+    q = vc2 + 2 * _B_CURVE * s_k + lift
+    vlim2 = np.minimum.accumulate(q[::-1])[::-1] - lift - 2 * _B_CURVE * s_k
+    dense_last = np.cumsum(np.bincount(owner, [len(c) for c in cum_p])).astype(np.int64) - 1
+    return dense_xy, dense_cum, sep, dense_last, np.maximum(vlim2, 4.0), base, n, total
 
 
 def _make_spec(index: int, seed: int, attempt: int, layouts: Sequence[str],
                min_agents: int, max_agents: int) -> _Spec:
+    """Draws scene `index` (layout, lane graph in the world frame, route tables, vehicles
+    and their parameters) from its own generator."""
     rng = np.random.default_rng([seed, index, attempt])
     name = layouts[int(rng.integers(len(layouts)))]
     lay = _BUILDERS[name](rng)
@@ -375,40 +416,65 @@ def _make_spec(index: int, seed: int, attempt: int, layouts: Sequence[str],
     th, sc = rng.uniform(0, 2 * np.pi), rng.uniform(0.9, 1.1)
     m = sc * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     shift = rng.uniform(-500.0, 500.0, 2)
-    lay.lanes = [p @ m.T + shift for p in lay.lanes]
     nl = len(lay.lanes)
-    lane_len = np.array([_length(p) for p in lay.lanes])
+    npl = np.array([len(p) for p in lay.lanes])
+    first = np.concatenate([[0], np.cumsum(npl)[:-1]])
+    flat = np.concatenate(lay.lanes) @ m.T + shift  # all lanes at once
+    lay.lanes = np.split(flat, first[1:])
+    seg = np.hypot(*np.diff(flat, axis=0).T)
+    seg[first[1:] - 1] = 0.0  # no segment between two lanes
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    lane_cum = [cum[a : a + n] - cum[a] for a, n in zip(first.tolist(), npl.tolist())]
+    lane_len = cum[first + npl - 1] - cum[first]
     pred = [[] for _ in range(nl)]
     for a, ss in enumerate(lay.succ):
         for b in ss:
             pred[b].append(a)
 
     R = len(lay.routes)
-    geo = [_route_geometry(lay.lanes, lane_len, r) for r in lay.routes]
+    rxy, rcum, rsep, rlast, rvlim2, rbase, rn, rtotal = _routes_geometry(
+        lay.lanes, lane_cum, lane_len, lay.routes)
     offs = np.full((R, nl + 1), np.nan)
-    ulim = np.full((R, nl + 1), np.inf)
+    branch = np.zeros((R, nl + 1), bool)
     yl = np.full(R, nl)
     ystart, jpt = np.full(R, np.inf), np.full(R, np.inf)
     yctrl, yleft = np.zeros(R, np.int64), np.zeros(R, bool)
+    llen = lane_len.tolist()
+    K = max(len(rt) for rt in lay.routes)
+    r_lanes = np.full((R, K), nl)  # lanes of each route, padded with the dummy lane
+    r_starts = np.full((R, K), np.inf)  # route offset where each lane starts
+    r_llen = np.full((R, K), np.inf)
+    cells_r, cells_c, cells_o, cells_u = [], [], [], []
     for r, route in enumerate(lay.routes):
-        starts = np.concatenate([[0.0], np.cumsum(lane_len[route])[:-1]])
-        on = set(route)
+        starts, acc = [], 0.0
+        for lane in route:
+            starts.append(acc)
+            acc += llen[lane]
+        r_lanes[r, : len(route)] = route
+        r_starts[r, : len(route)] = starts
+        r_llen[r, : len(route)] = lane_len[route]
+        seen = {lane: (starts[k], False) for k, lane in enumerate(route)}
         for k, lane in enumerate(route):
-            offs[r, lane] = starts[k]
             if lane in lay.yield_ctrl and yl[r] == nl:
                 yl[r], ystart[r], yctrl[r] = lane, starts[k], lay.yield_ctrl[lane]
                 yleft[r] = lay.turn[lane] == TURN_LEFT
-            if k > 0 and len(lay.succ[route[k - 1]]) > 1 and not np.isfinite(jpt[r]):
+            if k > 0 and len(lay.succ[route[k - 1]]) > 1 and jpt[r] == math.inf:
                 jpt[r] = starts[k]
         for k, lane in enumerate(route):
-            for p in pred[lane]:  # lanes merging into this one: project onto it
-                if p not in on and np.isnan(offs[r, p]):
-                    offs[r, p] = starts[k] - lane_len[p]
+            for p in pred[lane]:  # lanes merging into this one: projected onto it
+                if p not in seen:
+                    seen[p] = (starts[k] - llen[p], False)
             if k > 0:
-                for q in lay.succ[route[k - 1]]:  # lanes branching off: only their start
-                    if q not in on and np.isnan(offs[r, q]):
-                        offs[r, q], ulim[r, q] = starts[k], 3.0
+                for q in lay.succ[route[k - 1]]:  # lanes branching off: only near their start
+                    if q not in seen:
+                        seen[q] = (starts[k], True)
         jpt[r] = min(jpt[r], ystart[r])
+        cells_r += [r] * len(seen)
+        cells_c += list(seen)
+        cells_o += [o for o, _ in seen.values()]
+        cells_u += [u for _, u in seen.values()]
+    offs[cells_r, cells_c] = cells_o
+    branch[cells_r, cells_c] = cells_u
     conflict = np.zeros((nl + 1, nl + 1), np.int8)
     for a, b, t in lay.conflicts:
         conflict[a, b] = t
@@ -418,41 +484,49 @@ def _make_spec(index: int, seed: int, attempt: int, layouts: Sequence[str],
     wts = np.array([lay.sources[s][0] for s in src])
     n_target = int(rng.integers(min_agents, max_agents + 1))
     counts = rng.multinomial(n_target, wts / wts.sum())
-    routes_from = {s: [r for r, rt in enumerate(lay.routes) if rt[0] == s] for s in src}
-    vr, vs = [], []
-    for s, cnt in zip(src, counts):
-        if cnt == 0:
-            continue
-        L = lane_len[s]
-        lo, hi = (0.2 * L, L - 4.0) if lay.sources[s][1] else (0.05 * L, 0.95 * L)
-        pos = rng.uniform(lo, hi) - np.concatenate([[0.0], np.cumsum(rng.uniform(7.0, 25.0, cnt - 1))])
-        pos = pos[pos > -40.0]
-        cand = routes_from[s]
-        p = np.array([lay.route_weight[r] for r in cand])
-        vr.append(np.asarray(cand)[rng.choice(len(cand), size=len(pos), p=p / p.sum())])
-        vs.append(pos)
-    vr, vs = np.concatenate(vr), np.concatenate(vs)
+    routes_from = {}
+    for s in src:
+        cand = [r for r, rt in enumerate(lay.routes) if rt[0] == s]
+        routes_from[s] = (np.array(cand), np.cumsum([lay.route_weight[r] for r in cand]))
+    used = np.nonzero(counts)[0]
+    cnt = counts[used]
+    L = lane_len[[src[u] for u in used]]
+    approach = np.array([lay.sources[src[u]][1] for u in used])
+    # queue heads: on approaches mostly close to the junction, elsewhere anywhere
+    h = rng.random(len(used))
+    head = np.where(approach, L - 4.0 - (0.8 * L - 4.0) * h * h, 0.05 * L + 0.9 * L * h)
+    gaps = rng.uniform(7.0, 25.0, int(cnt.sum()))  # centre to centre, to the one ahead
+    q = np.repeat(np.arange(len(used)), cnt)  # queue of each vehicle
+    qfirst = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    gaps[qfirst] = 0.0
+    behind = np.cumsum(gaps)
+    vs = head[q] - (behind - behind[qfirst][q])
+    gap_ahead = np.where(gaps > 0, gaps, np.inf)
+    keep = vs > -40.0  # further back would not enter in time
+    vs, gap_ahead, q = vs[keep], gap_ahead[keep], q[keep]
+    u = rng.random(len(vs))
+    vr = np.empty(len(vs), np.int64)
+    for j, k in enumerate(used.tolist()):  # route choice per source lane
+        cand, cw = routes_from[src[k]]
+        on = q == j
+        vr[on] = cand[np.searchsorted(cw, u[on] * cw[-1], side="right")]
     V = len(vr)
-    lo, hi = lay.v0_range
-    v0 = rng.uniform(lo, hi, V)
-    veh = dict(route=vr, s=vs, v0=v0, amax=rng.uniform(1.0, 2.5, V), b=rng.uniform(1.5, 3.0, V),
-               thw=rng.uniform(0.9, 1.8, V), s0=rng.uniform(1.5, 3.0, V),
-               length=rng.uniform(4.2, 5.2, V), curve=rng.uniform(0.7, 1.3, V))
+    # desired speed, max accel, comfortable decel, time headway, min gap, length, curve factor
+    lo = np.array([lay.v0_range[0], 1.0, 1.5, 0.9, 1.5, 4.2, 0.7])
+    hi = np.array([lay.v0_range[1], 2.5, 3.0, 1.8, 3.0, 5.2, 1.3])
+    par = rng.uniform(lo[:, None], hi[:, None], (len(lo), V))
+    v0 = par[0]
+    veh = dict(route=vr, s=vs, v0=v0, amax=par[1], b=par[2], thw=par[3], s0=par[4],
+               length=par[5], curve=par[6])
     # start speeds: below desired, and consistent with the queue and a stop line ahead
-    v = v0 * rng.uniform(0.5, 1.0, V)
-    gap_ahead = np.full(V, np.inf)
-    first = np.array([lay.routes[r][0] for r in vr])
-    for s in np.unique(first):
-        idx = np.nonzero(first == s)[0]
-        idx = idx[np.argsort(-vs[idx])]
-        gap_ahead[idx[1:]] = vs[idx[:-1]] - vs[idx[1:]]
+    v = v0 * rng.uniform(0.6, 1.0, V)
     v = np.minimum(v, np.maximum(gap_ahead - veh["length"] - veh["s0"], 0.0) / veh["thw"])
-    d_line = ystart[vr] - vs - veh["length"] / 2 - veh["s0"]
+    d_line = ystart[vr] - vs - veh["length"] / 2 - 1.0
     stop = yctrl[vr] == _CTRL_STOP
     v[stop] = np.minimum(v[stop], np.sqrt(2 * 2.0 * np.maximum(d_line[stop], 0.0)))
     veh["v"] = v
-    return _Spec(index, attempt, lay, rng, lane_len, [g[0] for g in geo], [g[1] for g in geo],
-                 [g[2] for g in geo], np.array([g[3] for g in geo]), offs, ulim, yl, ystart,
+    return _Spec(index, attempt, lay, rng, lane_len, lane_cum, rxy, rcum, rsep, rlast, rvlim2,
+                 rbase, rn, rtotal, r_lanes, r_starts, r_llen, offs, branch, yl, ystart,
                  yctrl, yleft, jpt, conflict, veh)
 
 
@@ -467,13 +541,14 @@ def _pad_stack(arrs: list, length: int, fill) -> np.ndarray:
 
 
 def _simulate(specs: list, warmup: int, steps: int):
-    """Runs the IDM / yield simulation for a batch of scenes. Returns, per scene, the
-    recorded arc-length positions (steps, V_s) and the batch arrays for the gathers."""
+    """Runs the IDM / yield simulation for a batch of scenes: `warmup` steps, then `steps`
+    recorded ones. Returns the arc length of every vehicle along its route (steps, S, V);
+    scene b's vehicles are [:, b, :V_b]."""
     S = len(specs)
     V = max(len(sp.veh["route"]) for sp in specs)
     R = max(len(sp.route_len) for sp in specs)
     NL1 = max(sp.offs.shape[1] for sp in specs)
-    K = max(len(r) for sp in specs for r in sp.layout.routes)
+    K = max(sp.route_lanes.shape[1] for sp in specs)
     N = S * V
 
     def vfield(name, fill):
@@ -489,78 +564,66 @@ def _simulate(specs: list, warmup: int, steps: int):
     sqrt_ab2 = 2 * np.sqrt(amax * bb)
 
     # route tables (S, R, ...) -> per vehicle
-    def rfield(get, fill, width=None):
-        rows = []
-        for sp in specs:
-            a = np.asarray(get(sp))
-            if width is not None:
-                a2 = np.full((a.shape[0], width), fill, dtype=a.dtype)
-                a2[:, : a.shape[1]] = a
-                a = a2
-            rows.append(a)
-        return _pad_stack(rows, R, fill)
+    def rfield(get, fill):
+        return _pad_stack([np.asarray(get(sp)) for sp in specs], R, fill)
 
     bidx = np.arange(S)[:, None]
     offs = rfield(lambda sp: _pad_nl(sp.offs, NL1, np.nan), np.nan)[bidx, route]  # (S,V,NL1)
-    ulim = rfield(lambda sp: _pad_nl(sp.ulim, NL1, np.inf), np.inf)[bidx, route]
-    yl = rfield(lambda sp: np.where(sp.yl == sp.offs.shape[1] - 1, NL1 - 1, sp.yl), NL1 - 1)[bidx, route]
+    branch = rfield(lambda sp: _pad_nl(sp.branch, NL1, False), False)[bidx, route]
+    # two tables per vehicle: [lanes incl. branches | lanes excl. branches] (S, V, 2 NL1)
+    offs2 = np.concatenate([offs, np.where(branch, np.nan, offs)], axis=-1)
+    yl = rfield(lambda sp: np.where(sp.yl == sp.offs.shape[1] - 1, NL1 - 1, sp.yl), NL1 - 1)
+    yl = yl[bidx, route]  # the dummy lane is NL1 - 1 in the batch
     ystart = rfield(lambda sp: sp.ystart, np.inf)[bidx, route]
     yctrl = rfield(lambda sp: sp.yctrl, 0)[bidx, route]
     yleft = rfield(lambda sp: sp.yleft, False)[bidx, route]
     rlen = rfield(lambda sp: sp.route_len, 0.0)[bidx, route]
 
-    def lanes_of(sp):
-        dummy = sp.offs.shape[1] - 1
-        out = np.full((len(sp.layout.routes), K), NL1 - 1)
-        for r, rt in enumerate(sp.layout.routes):
-            out[r, : len(rt)] = [l if l != dummy else NL1 - 1 for l in rt]
-        return out
+    def kfield(name, fill, dummy=False):  # (S, R, K) -> per vehicle (N, K)
+        out = np.full((S, R, K), fill, dtype=getattr(specs[0], name).dtype)
+        for b, sp in enumerate(specs):
+            a = getattr(sp, name)
+            if dummy:
+                a = np.where(a == sp.offs.shape[1] - 1, NL1 - 1, a)
+            out[b, : a.shape[0], : a.shape[1]] = a
+        return out[bidx, route].reshape(N, K)
 
-    def starts_of(sp):
-        out = np.full((len(sp.layout.routes), K), np.inf)
-        for r, rt in enumerate(sp.layout.routes):
-            out[r, : len(rt)] = np.concatenate([[0.0], np.cumsum(sp.lane_len[rt])[:-1]])
-        return out
-
-    def llen_of(sp):
-        out = np.full((len(sp.layout.routes), K), np.inf)
-        for r, rt in enumerate(sp.layout.routes):
-            out[r, : len(rt)] = sp.lane_len[rt]
-        return out
-
-    rl = rfield(lanes_of, NL1 - 1)[bidx, route].reshape(N, K)
-    rst = rfield(starts_of, np.inf)[bidx, route].reshape(N, K)
-    rll = rfield(llen_of, np.inf)[bidx, route].reshape(N, K)
-    vlim2 = [np.concatenate(sp.route_vlim2) for sp in specs]
-    # curve limit lookup: flat array of all routes' points
-    flat_v, base_r, npts = [], np.zeros((S, V), np.int64), np.zeros((S, V), np.int64)
+    rl = kfield("route_lanes", NL1 - 1, dummy=True)
+    rst = kfield("route_starts", np.inf)
+    rll = kfield("route_lane_len", np.inf)
+    # curve limit lookup in the batch's routes laid end to end
+    base_r, npts = np.zeros((S, V), np.int64), np.full((S, V), 2, np.int64)
     off = 0
     for b, sp in enumerate(specs):
-        starts = off + np.concatenate([[0], np.cumsum([len(p) for p in sp.route_vlim2])[:-1]])
         nv = len(sp.veh["route"])
-        base_r[b, :nv] = starts[sp.veh["route"]]
-        npts[b, :nv] = [len(sp.route_vlim2[r]) for r in sp.veh["route"]]
-        flat_v.append(vlim2[b])
-        off += len(vlim2[b])
-    flat_vlim2 = np.concatenate(flat_v)
-    npts = np.maximum(npts, 2)
+        base_r[b, :nv] = off + sp.route_base[sp.veh["route"]]
+        npts[b, :nv] = sp.route_n[sp.veh["route"]]
+        off += len(sp.route_vlim2)
+    flat_vlim2 = np.concatenate([sp.route_vlim2 for sp in specs])
 
     conf = np.zeros((S, NL1, NL1), np.int8)
     for b, sp in enumerate(specs):
         n1 = sp.conflict.shape[0]
         conf[b, : n1 - 1, : n1 - 1] = sp.conflict[:-1, :-1]
-    conf_flat = conf.reshape(-1)
-    offs_flat, ulim_flat = offs.reshape(-1), ulim.reshape(-1)
-    base_pair = ((bidx * V + np.arange(V)[None, :]) * NL1)[:, :, None]  # (S,V,1)
+    conf_flat = (conf.astype(np.uint8) - 1).reshape(-1)  # 255 none, 0 whole, 1 tail
+    offs_flat = offs2.reshape(-1)
+    base_pair = ((bidx * V + np.arange(V)[None, :]) * (2 * NL1))[:, :, None]  # (S,V,1)
     base_conf = ((bidx * NL1 + yl) * NL1)[:, :, None]  # (S,V,1)
-    eye = np.eye(V, dtype=bool)[None]
+    noteye = ~np.eye(V, dtype=bool)[None]
     # static: conflicts between yield lanes (for priority among approaching vehicles)
     cy = conf[bidx[:, :, None], yl[:, :, None], yl[:, None, :]] == _CONF_WHOLE  # (S,V,V)
-    cy &= ~eye & exists[:, None, :]
-    half_len = 0.5 * (length[:, :, None] + length[:, None, :])
+    cy &= noteye & exists[:, None, :]
+    half_len = 0.5 * length
     has_yl = np.isfinite(ystart)
     tie = np.arange(V)[None, :] * 1e-6  # strict priority order
     rowk = np.arange(N) * K
+    kmax = rowk + K - 1
+    kk = np.clip((rst <= s.reshape(N, 1)).sum(1) - 1, 0, K - 1) + rowk  # lane slot (flat)
+    rowv = np.arange(N) * V
+    rows = bidx * V
+    ctrl_none, ctrl_yield = yctrl == _CTRL_NONE, yctrl == _CTRL_YIELD
+    ctrl_stop = yctrl == _CTRL_STOP
+    left_pen = 1.5 * yleft
 
     stopped = np.zeros((S, V), bool)
     stop_step = np.zeros((S, V))
@@ -570,39 +633,44 @@ def _simulate(specs: list, warmup: int, steps: int):
             rec[t - warmup] = s
         present = exists & (s <= rlen)
         # the lane each vehicle is on, and its offset into it
-        kk = np.clip((rst <= s.reshape(N, 1)).sum(1) - 1, 0, K - 1) + rowk
+        # (s never decreases and every lane is longer than a step: at most one lane on)
+        kk += (s.reshape(N) >= rst.take(np.minimum(kk + 1, kmax))) & (kk < kmax)
         cur = rl.take(kk).reshape(S, V)
         u = s - rst.take(kk).reshape(S, V)
         rem = rll.take(kk).reshape(S, V) - u
-        # leader: nearest vehicle ahead on (or merging into / just leaving) my route
-        pidx = base_pair + cur[:, None, :]
-        ahead = offs_flat.take(pidx) + u[:, None, :] - s[:, :, None]
-        ok = (ahead > 0) & (u[:, None, :] <= ulim_flat.take(pidx)) & present[:, None, :] & ~eye
-        gap = np.where(ok, ahead - half_len, np.inf)
-        jl = gap.argmin(-1)
-        g = np.take_along_axis(gap, jl[:, :, None], -1)[:, :, 0]
-        vlead = np.take_along_axis(v, jl, -1)
+        # leader: nearest vehicle ahead on (or merging into / just leaving) my route.
+        # bumper gap = offs[i, lane_j] + u_j - len_j/2 - (s_i + len_i/2); a vehicle counts
+        # when its gap > -4 m (i.e. its centre is about ahead of mine; never i itself,
+        # whose "gap" is -len_i <= -4.2 m).
+        col = cur + (u > _BRANCH_U) * NL1
+        gap = offs_flat.take(base_pair + col[:, None, :])
+        gap += (u - half_len - 1e9 * ~present)[:, None, :]
+        gap -= (s + half_len)[:, :, None]
+        gap = np.where(gap > -4.0, gap, np.inf)  # NaN > -4 is False
+        jl = gap.argmin(-1)  # (S, V) leader slot
+        g = gap.reshape(-1).take(jl.reshape(N) + rowv).reshape(S, V)
+        vlead = v.reshape(-1).take(jl + rows)
         # junction: approach state, priority keys, waiting
         d_line = ystart - s - 0.5 * length
         before = has_yl & (s < ystart)
         tte = d_line / np.maximum(v, 1.0)
         near = before & (d_line < 50.0) & ((tte < _NEAR_TIME) | (d_line < _NEAR_DIST))
-        newly = near & (yctrl == _CTRL_STOP) & ~stopped & (d_line < s0 + 2.5) & (v < 0.5)
+        newly = near & ctrl_stop & ~stopped & (d_line < 3.0) & (v < 0.8)
         stopped |= newly
         stop_step = np.where(newly, t, stop_step)
-        key = np.full((S, V), np.inf)
-        key = np.where(near & (yctrl == _CTRL_NONE), tte + 1.5 * yleft, key)
-        key = np.where(near & (yctrl == _CTRL_YIELD), 100.0 + tte, key)
-        key = np.where(near & (yctrl == _CTRL_STOP) & stopped, 100.0 + 0.1 * stop_step, key)
-        key = key + tie
+        key = np.where(ctrl_none, tte + left_pen, np.where(ctrl_yield, 100.0 + tte,
+                                                           100.0 + 0.1 * stop_step))
+        key = np.where(near & (~ctrl_stop | stopped), key + tie, np.inf)
         prio = (cy & (key[:, None, :] < key[:, :, None])).any(-1)
+        # occupancy: conflicting lane taken (anywhere / close to its end)
+        level = present * (1 + (rem < 3.0 + 1.5 * v))  # 0 absent, 1 whole only, 2 also tail
         cm = conf_flat.take(base_conf + cur[:, None, :])
-        occ = ((cm == _CONF_WHOLE) | ((cm == _CONF_TAIL) & (rem < 3.0 + 1.5 * v)[:, None, :]))
-        occ = (occ & present[:, None, :] & ~eye).any(-1)
-        wait = near & (((yctrl == _CTRL_STOP) & ~stopped) | occ | prio)
-        wait &= d_line > v * v / (2 * 5.0)  # too close to stop comfortably: go
-        use_line = wait & (d_line < g)
-        g = np.where(use_line, d_line, g)
+        occ = (cm < level.astype(np.uint8)[:, None, :]).any(-1)
+        wait = near & ((ctrl_stop & ~stopped) | occ | prio)
+        wait &= d_line - 1.0 > v * v / (2 * 5.0)  # too close to stop comfortably: go
+        g_line = d_line - 1.0 + s0  # the front stops about 1 m before the junction
+        use_line = wait & (g_line < g)
+        g = np.where(use_line, g_line, g)
         vlead = np.where(use_line, 0.0, vlead)
         # IDM
         idx = np.minimum((np.maximum(s, 0.0) * (1 / _DS)).astype(np.int64), npts - 1)
@@ -610,7 +678,7 @@ def _simulate(specs: list, warmup: int, steps: int):
         r4 = v / vd
         r4 = r4 * r4
         sstar = s0 + np.maximum(0.0, v * thw + v * (v - vlead) / sqrt_ab2)
-        inter = np.where(np.isfinite(g), sstar / np.maximum(g, 0.1), 0.0)
+        inter = sstar / np.maximum(g, 0.1)  # 0 without a leader (g = inf)
         acc = amax * (1.0 - r4 * r4 - inter * inter)
         acc = np.clip(acc, -_MAX_DECEL, amax)
         vn = np.maximum(v + acc * DT, 0.0)
@@ -630,20 +698,29 @@ def _pad_nl(a: np.ndarray, nl1: int, fill) -> np.ndarray:
 # --------------------------------------------------------------------------- scenes
 
 
-def _exposed_lanes(lay: _Layout, spacing: float) -> list[Lane]:
+def _exposed_lanes(sp: _Spec, spacing: float) -> list[Lane]:
+    """Every lane of the layout, resampled to 9 m + 1 points and cut into m segments of
+    10 points (about `spacing` metres apart)."""
+    lay = sp.layout
+    m = np.maximum(1, np.ceil(sp.lane_len / (9 * spacing)).astype(np.int64))
+    n = 9 * m + 1
+    pts = _flat_resample(lay.lanes, sp.lane_cum, list(range(len(lay.lanes))), sp.lane_len, n,
+                         sp.lane_len / (n - 1))[0]
+    base = np.concatenate([[0], np.cumsum(n)[:-1]])
     out = []
-    for i, p in enumerate(lay.lanes):
-        m = max(1, int(math.ceil(_length(p) / (9 * spacing))))
-        for j, seg in enumerate(split_polyline(_resample(p, 9 * m + 1))):
-            out.append(Lane(centerline=seg, has_traffic_control=int(lay.control[i]),
-                            turn_direction=int(lay.turn[i]), is_intersection=int(lay.inter[i]),
-                            lane_id=f"{i}_{j}"))
+    for i in range(len(lay.lanes)):
+        ctrl, turn, inter = int(lay.control[i]), int(lay.turn[i]), int(lay.inter[i])
+        for j, seg in enumerate(split_polyline(pts[base[i] : base[i] + n[i]])):
+            out.append(Lane(centerline=seg, has_traffic_control=ctrl, turn_direction=turn,
+                            is_intersection=inter, lane_id=f"{i}_{j}"))
     return out
 
 
 def _to_scene(sp: _Spec, s_rec: np.ndarray, seed: int, num_observed: int, noise: float,
               lane_spacing: float, min_agents: int) -> Optional[Scene]:
-    """Turns recorded arc lengths (T, V) into a Scene, or None if the draw is unusable."""
+    """Turns recorded arc lengths (T, V) into a Scene, or None if the draw is unusable:
+    fewer than min_agents vehicles seen at >= 2 observed steps, or (in the first
+    _STRICT_ATTEMPTS draws) no fully observed vehicle to be the focal agent."""
     T = s_rec.shape[0]
     r = sp.veh["route"]
     L = sp.route_len[r]
@@ -657,7 +734,11 @@ def _to_scene(sp: _Spec, s_rec: np.ndarray, seed: int, num_observed: int, noise:
     jp = sp.jpt[r]
     enters = full & (s_t[:, num_observed - 1] < jp) & (s_t[:, -1] > jp)
     involved = full & np.isfinite(jp) & (s_t[:, -1] > jp - 10.0) & (s_t[:, 0] < jp + 30.0)
-    for level in (enters, involved, full & moved, full):
+    levels = [enters, involved, full & moved, full]
+    if sp.attempt >= _STRICT_ATTEMPTS:  # long horizons: the longest-observed vehicle
+        nvalid = np.where(valid[:, num_observed - 1], valid.sum(1), -1)
+        levels.append(nvalid == nvalid.max())
+    for level in levels:
         cand = np.nonzero(level & keep)[0]
         if len(cand):
             break
@@ -668,19 +749,17 @@ def _to_scene(sp: _Spec, s_rec: np.ndarray, seed: int, num_observed: int, noise:
     # positions and headings from the route geometry
     kv = np.nonzero(keep)[0]
     A = len(kv)
-    pos = np.empty((A, T, 2))
-    head = np.empty((A, T))
-    for a, i in enumerate(kv):  # A <= 30 gathers over T
-        rp, th = sp.route_pts[r[i]], sp.route_theta[r[i]]
-        x = np.clip(s_t[i] / _DS, 0.0, len(rp) - 1.0)
-        i0 = np.minimum(x.astype(np.int64), len(rp) - 2)
-        f = (x - i0)[:, None]
-        pos[a] = rp[i0] * (1 - f) + rp[i0 + 1] * f
-        head[a] = th[i0] * (1 - f[:, 0]) + th[i0 + 1] * f[:, 0]
+    rk = r[kv]
+    x = np.clip(s_t[kv], 0.0, sp.route_len[rk][:, None]) + sp.route_sep[rk][:, None]  # (A, T)
+    cum, xy = sp.route_cum, sp.route_xy
+    pos = np.stack([np.interp(x, cum, xy[:, 0]), np.interp(x, cum, xy[:, 1])], axis=-1)
+    # heading: direction of the dense segment the vehicle is on
+    seg = np.minimum(np.searchsorted(cum, x, side="right") - 1, sp.route_last[rk][:, None] - 1)
+    dxy = xy[seg + 1] - xy[seg]
     pos += sp.rng.normal(0.0, noise, pos.shape)
     val = valid[kv]
     pos[~val] = np.nan
-    head = np.where(val, _wrap(head), np.nan)
+    head = np.where(val, np.arctan2(dxy[..., 1], dxy[..., 0]), np.nan)
     scored = full[kv] & moved[kv]
     name = sp.layout.name
     return Scene(
@@ -691,7 +770,7 @@ def _to_scene(sp: _Spec, s_rec: np.ndarray, seed: int, num_observed: int, noise:
         valid=val,
         num_observed=num_observed,
         timestamps=np.arange(T) * DT,
-        lanes=_exposed_lanes(sp.layout, lane_spacing),
+        lanes=_exposed_lanes(sp, lane_spacing),
         scored=scored,
         focal=int(np.searchsorted(kv, focal_v)),
         headings=head,
@@ -709,7 +788,12 @@ def load(path=None, *, num_scenes: int = 1000, seed: int = 0, num_observed: int 
 
     `path` is ignored (the common reader signature). Each scene has
     T = num_observed + num_future steps at 10 Hz, recorded after `warmup_steps` of
-    simulation, and `min_agents..max_agents` vehicles drawn (fewer may remain visible)."""
+    simulation. Per scene, min_agents..max_agents vehicles are drawn; those seen at fewer
+    than 2 observed steps are left out, and a draw with fewer than min_agents left (or no
+    fully observed vehicle) is redrawn. `layouts` picks the road layouts (uniformly),
+    `noise_std` is the observation noise (m) on positions, `lane_spacing` the point spacing
+    (m) of the exposed lane segments. `batch_size` (scenes simulated together) changes
+    the speed only, never a scene."""
     del path
     layouts = tuple(layouts)
     for lay in layouts:
@@ -719,31 +803,44 @@ def load(path=None, *, num_scenes: int = 1000, seed: int = 0, num_observed: int 
         raise ValueError(f"need 1 <= min_agents <= max_agents, got {min_agents}, {max_agents}")
     if num_observed < 2 or num_future < 1:
         raise ValueError("need num_observed >= 2 and num_future >= 1")
-    T = num_observed + num_future
+    opts = dict(seed=seed, num_observed=num_observed, num_future=num_future, layouts=layouts,
+                min_agents=min_agents, max_agents=max_agents, noise_std=noise_std,
+                warmup_steps=warmup_steps, lane_spacing=lane_spacing, batch_size=batch_size)
     chunk = 4 * batch_size
-    for c0 in range(start, start + num_scenes, chunk):
-        todo = [(i, 0) for i in range(c0, min(c0 + chunk, start + num_scenes))]
-        done: dict[int, Scene] = {}
-        while todo:
-            specs = [_make_spec(i, seed, a, layouts, min_agents, max_agents) for i, a in todo]
-            specs.sort(key=lambda sp: len(sp.veh["route"]))  # less padding per batch
-            todo = []
-            for b0 in range(0, len(specs), batch_size):
-                group = specs[b0 : b0 + batch_size]
-                rec = _simulate(group, warmup_steps, T)
-                for g, sp in enumerate(group):
-                    nv = len(sp.veh["route"])
-                    sc = _to_scene(sp, rec[:, g, :nv], seed, num_observed, noise_std,
-                                   lane_spacing, min_agents)
-                    if sc is not None:
-                        done[sp.index] = sc
-                    elif sp.attempt + 1 < _MAX_ATTEMPTS:
-                        todo.append((sp.index, sp.attempt + 1))
-                    else:
-                        raise RuntimeError(f"synthetic scene {sp.index} (seed {seed}): "
-                                           f"no usable draw in {_MAX_ATTEMPTS} attempts")
-        for i in sorted(done):
-            yield done[i]
+    stop = start + num_scenes
+    for c0 in range(start, stop, chunk):
+        yield from _chunk(c0, min(c0 + chunk, stop), **opts)
+
+
+def _chunk(i0: int, i1: int, *, seed: int, num_observed: int, num_future: int,
+           layouts: tuple, min_agents: int, max_agents: int, noise_std: float,
+           warmup_steps: int, lane_spacing: float, batch_size: int) -> Iterator[Scene]:
+    """Scenes i0..i1-1, simulated in batches of similar vehicle counts."""
+    T = num_observed + num_future
+    todo = [(i, 0) for i in range(i0, i1)]
+    done: dict[int, Scene] = {}
+    while todo:
+        specs = [_make_spec(i, seed, a, layouts, min_agents, max_agents) for i, a in todo]
+        specs.sort(key=lambda sp: len(sp.veh["route"]))  # less padding per batch
+        todo = []
+        for b0 in range(0, len(specs), batch_size):
+            group = specs[b0 : b0 + batch_size]
+            rec = _simulate(group, warmup_steps, T)
+            for g, sp in enumerate(group):
+                nv = len(sp.veh["route"])
+                sc = _to_scene(sp, rec[:, g, :nv], seed, num_observed, noise_std,
+                               lane_spacing, min_agents)
+                if sc is not None:
+                    done[sp.index] = sc
+                elif sp.attempt + 1 < _MAX_ATTEMPTS:
+                    todo.append((sp.index, sp.attempt + 1))
+                else:
+                    raise RuntimeError(
+                        f"synthetic scene {sp.index} (seed {seed}): no usable draw in "
+                        f"{_MAX_ATTEMPTS} attempts (each had fewer than min_agents="
+                        f"{min_agents} visible vehicles or no fully observed one)")
+    for i in sorted(done):
+        yield done[i]
 
 
 def generate(num_scenes: int, seed: int = 0, **options) -> list[Scene]:

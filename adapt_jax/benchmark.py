@@ -1,0 +1,1145 @@
+"""Side-by-side speed benchmark: the JAX model, the project's torch reference and (with
+`--official_repo`) the authors' PyTorch code, on the same inputs and the same weights.
+
+    python scripts/benchmark.py --official-repo /tmp/official_adapt --out benchmark/report.json
+    python scripts/benchmark.py --quick --out /tmp/report.json      # CI smoke run (< 60 s)
+    python scripts/benchmark.py --only profile                       # where the JAX time goes
+
+Measured in one process (so every ratio compares numbers taken under the same load):
+  train     forward + backward + Adam steps at batch 64 and 16 (JAX: jitted, donated state,
+            compile time reported separately), medians after warm-up;
+  predict   latency of one scene (batch 1, 20 agents, 150 lanes) and throughput at batch 64;
+  scaling   one scene with 1..128 agents and 150 lanes: one scene-centric pass (ADAPT) vs an
+            agent-centric loop that re-runs the model once per agent on the same scene;
+  interaction  the train/predict pair on real INTERACTION cases, when $ADAPT_DATA_DIR has them;
+  profile   (opt-in) per-module JAX timings and measured alternatives for the known waste.
+Also: FLOPs of a JAX train step (XLA cost analysis), the rate of a jitted 2048x2048 float32
+matmul in the same run (for the achieved fraction), peak RSS per phase (a sampling thread)
+and the process maxrss. Timings on a shared machine are perturbed by concurrent load; the
+report records the load average before and after.
+
+Shapes: B scenes, A agent slots, Va vectors per agent, L lane slots, Vl vectors per lane,
+F = 128 vector width, K = 6 modes, T = 30 future steps.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import importlib
+import itertools
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import sys
+import threading
+import time
+import types
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from adapt_jax.batch import NUM_FUTURE, VECTOR_WIDTH, Batch
+
+SceneDict = dict  # official.preprocess layout: agent_data, lane_data, meta_info, labels, ...
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SYSTEMS = ("jax", "torch", "official")
+
+
+# ----------------------------------------------------------------------------- workload
+def argoverse_like_scene(rng: np.random.Generator, num_agents: int, num_lanes: int, *,
+                         agent_vectors: int = 19, lane_vectors: int = 9) -> SceneDict:
+    """One scene in the official vector layout (normalized frame, focal agent at the origin).
+
+    Agents 0 (focal) and 1 (AV) have all `agent_vectors` observed vectors, the others 2..Va
+    (they appear late); futures are valid throughout for 0 and 1 and for most fully observed
+    agents, cut at a random step for the rest. Lane segments have 1..Vl vectors.
+    Returns agent_data [(n_i, F)], lane_data [(m_j, F)], meta_info (A, 5), labels (A, T, 2),
+    label_is_valid (A, T) and consider (scored agent indices), float32 / bool / int64."""
+    Va, Vl, A, L = agent_vectors, lane_vectors, num_agents, num_lanes
+    T_obs = Va + 1
+    agent_data: list[np.ndarray] = []
+    meta = np.zeros((A, 5), np.float32)
+    labels = np.zeros((A, NUM_FUTURE, 2), np.float32)
+    valid = np.zeros((A, NUM_FUTURE), bool)
+    scored = np.zeros(A, bool)
+    for i in range(A):
+        n = Va if i < 2 else int(rng.integers(2, Va + 1))
+        heading = rng.uniform(-math.pi, math.pi)
+        speed = rng.uniform(0.0, 1.5)  # metres per 0.1 s step
+        step = speed * np.array([math.cos(heading), math.sin(heading)])
+        track = np.cumsum(step + rng.normal(0, 0.05, (T_obs + NUM_FUTURE, 2)), axis=0)  # (T_obs+T, 2)
+        track += (-track[T_obs - 1]) if i == 0 else rng.uniform(-40, 40, 2)
+        obs = track[T_obs - n - 1:T_obs]  # (n+1, 2): the agent's observed points
+        v = np.zeros((n, VECTOR_WIDTH), np.float32)
+        v[:, 0:2], v[:, 2:4] = obs[:-1], obs[1:]
+        v[:, 4] = np.arange(T_obs - n, T_obs) * 0.1  # time of each vector's end point
+        v[:, 5 + (1 if i == 0 else 0 if i == 1 else 2)] = 1.0  # is AV / is focal / is other
+        v[:, 8], v[:, 9] = i, np.arange(1, n + 1)
+        agent_data.append(v)
+        (px, py), (x, y) = obs[-2], obs[-1]
+        meta[i] = [math.atan2(y - py, x - px), x, y, px, py]
+        labels[i] = track[T_obs:]
+        if i < 2 or (n == Va and rng.random() < 0.7):
+            valid[i] = True
+        else:
+            valid[i, :int(rng.integers(0, NUM_FUTURE + 1))] = True
+        moved = float(np.linalg.norm(obs[-1] - obs[0]))
+        scored[i] = i == 0 or (n == Va and valid[i].all() and moved > 6.0)
+    labels *= valid[..., None]
+
+    lane_data: list[np.ndarray] = []
+    counts = rng.integers(1, Vl + 1, L)
+    for j in range(L):
+        n = int(counts[j])
+        heading = rng.uniform(-math.pi, math.pi) + np.cumsum(rng.normal(0, 0.05, n + 1))
+        pts = np.cumsum(rng.uniform(1.0, 3.0, (n + 1, 1)) * np.stack([np.cos(heading), np.sin(heading)], -1), 0)
+        pts += rng.uniform(-60, 60, 2)  # (n+1, 2)
+        prepre = np.concatenate([2 * pts[:1] - pts[1:2], pts[:-2]], 0)  # (n, 2)
+        v = np.zeros((n, VECTOR_WIDTH), np.float32)
+        v[:, -1], v[:, -2] = pts[:-1, 0], pts[:-1, 1]
+        v[:, -3], v[:, -4] = pts[1:, 0], pts[1:, 1]
+        v[:, -5], v[:, -6], v[:, -7] = 1.0, np.arange(1, n + 1), A + j
+        v[:, -8] = rng.choice([-1.0, 1.0])
+        v[:, -9] = rng.choice([-1.0, 0.0, 1.0])
+        v[:, -10] = rng.choice([-1.0, 1.0])
+        v[:, -17], v[:, -18] = prepre[:, 0], prepre[:, 1]
+        lane_data.append(v)
+    return dict(agent_data=agent_data, lane_data=lane_data, meta_info=meta, labels=labels,
+                label_is_valid=valid, consider=np.flatnonzero(scored))
+
+
+def argoverse_like_scenes(rng: np.random.Generator, n: int, agents: tuple[int, int] = (8, 40),
+                          lanes: tuple[int, int] = (80, 200)) -> list[SceneDict]:
+    """`n` scenes with uniform agent and lane counts in the inclusive ranges."""
+    return [argoverse_like_scene(rng, int(rng.integers(agents[0], agents[1] + 1)),
+                                 int(rng.integers(lanes[0], lanes[1] + 1))) for _ in range(n)]
+
+
+def scene_dict_from_vectorized(vs: Any) -> SceneDict:
+    """A `VectorizedScene` (prefix vector masks) -> the per-scene lists of SceneDict."""
+    return dict(
+        agent_data=[vs.agent_vectors[i, vs.agent_vector_mask[i]] for i in range(vs.num_agents)],
+        lane_data=[vs.lane_vectors[j, vs.lane_vector_mask[j]] for j in range(vs.num_lanes)],
+        meta_info=vs.meta, labels=vs.targets, label_is_valid=vs.target_valid,
+        consider=np.flatnonzero(vs.scored))
+
+
+def interaction_cases(root: Path, n: int) -> list[Any]:
+    """Up to `n` vectorized INTERACTION cases (scene frame), taken round-robin over the
+    scenario folders so that every recorded scenario contributes; cases without a lane or
+    without a scored agent are left out (the official code cannot take them)."""
+    from adapt_jax import data
+
+    folders = sorted(p for p in (root / "recorded_trackfiles").iterdir() if p.is_dir())
+    per = max(1, math.ceil(n / max(1, len(folders))))
+    picked: list[list[Any]] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for folder in folders:
+            got = []
+            for scene in data.load("interaction", folder):
+                vs = data.vectorize(scene, frame="scene")
+                if vs.num_lanes and vs.scored.any():
+                    got.append(vs)
+                if len(got) == per:
+                    break
+            picked.append(got)
+    flat = [vs for group in itertools.zip_longest(*picked) for vs in group if vs is not None]
+    return flat[:n]
+
+
+def pad_budget(scenes: Sequence[SceneDict]) -> dict[str, int]:
+    """The padded sizes A, Va, L, Vl that hold every scene."""
+    return dict(A=max(len(s["agent_data"]) for s in scenes),
+                Va=max(len(v) for s in scenes for v in s["agent_data"]),
+                L=max(len(s["lane_data"]) for s in scenes),
+                Vl=max(len(v) for s in scenes for v in s["lane_data"]))
+
+
+def make_batch(scenes: Sequence[SceneDict], pad_to: Optional[dict[str, int]] = None) -> Batch:
+    from adapt_jax.interop import official
+
+    return official.collate(scenes, pad_to=pad_to)
+
+
+def workload_stats(scenes: Sequence[SceneDict], pad: dict[str, int]) -> dict[str, Any]:
+    """Mean sizes and the fraction of padded slots / vector entries that are real."""
+    na = np.array([len(s["agent_data"]) for s in scenes])
+    nl = np.array([len(s["lane_data"]) for s in scenes])
+    va = np.array([len(v) for s in scenes for v in s["agent_data"]])
+    vl = np.array([len(v) for s in scenes for v in s["lane_data"]])
+    av = np.concatenate([v for s in scenes for v in s["agent_data"]])
+    lv = np.concatenate([v for s in scenes for v in s["lane_data"]])
+    return dict(
+        scenes=len(scenes), padded_shape=pad,
+        agents_mean=float(na.mean()), agents_min=int(na.min()), agents_max=int(na.max()),
+        lanes_mean=float(nl.mean()), lanes_min=int(nl.min()), lanes_max=int(nl.max()),
+        agent_vectors_mean=float(va.mean()), lane_vectors_mean=float(vl.mean()),
+        agent_columns_used=np.flatnonzero(np.any(av != 0, 0)).tolist(),
+        lane_columns_used=(np.flatnonzero(np.any(lv != 0, 0)) - VECTOR_WIDTH).tolist(),
+        real_fraction=dict(
+            agent_slots=float(na.mean() / pad["A"]), lane_slots=float(nl.mean() / pad["L"]),
+            agent_vectors=float(va.sum() / (len(scenes) * pad["A"] * pad["Va"])),
+            lane_vectors=float(vl.sum() / (len(scenes) * pad["L"] * pad["Vl"])),
+            agent_vectors_in_real_agents=float(va.mean() / pad["Va"]),
+            lane_vectors_in_real_lanes=float(vl.mean() / pad["Vl"]),
+        ))
+
+
+# ------------------------------------------------------------------------------ helpers
+def measure(call: Callable[[], Any], repeats: int, warmup: int) -> dict[str, Any]:
+    """Wall time of `call()` (which must wait for its result): `warmup` untimed calls, then
+    `repeats` timed ones. -> median_s, min_s, max_s, times_s."""
+    for _ in range(warmup):
+        call()
+    times = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return dict(median_s=statistics.median(times), min_s=min(times), max_s=max(times),
+                times_s=times)
+
+
+def _rss_bytes() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:  # not Linux: fall back to the process maximum
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _maxrss_mb() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / (1024 * 1024) if sys.platform == "darwin" else r / 1024
+
+
+class PeakRSS:
+    """Resident-set peak during a `with` block, sampled every 5 ms by a thread. Before the
+    block, freed heap is handed back to the OS (malloc_trim) so that the start is fair."""
+
+    def __enter__(self) -> "PeakRSS":
+        try:
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        except (OSError, AttributeError):
+            pass
+        self.start = self.peak = _rss_bytes()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.005):
+            self.peak = max(self.peak, _rss_bytes())
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+    @property
+    def result(self) -> dict[str, float]:
+        mb = 1024 * 1024
+        return dict(rss_start_mb=self.start / mb, rss_peak_mb=self.peak / mb,
+                    rss_growth_mb=(self.peak - self.start) / mb)
+
+
+def _flops(compiled: Any) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan")))
+
+
+def _memory(compiled: Any) -> dict[str, float]:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # not every backend implements it
+        return {}
+    if m is None:
+        return {}
+    mb = 1024 * 1024
+    return dict(xla_temp_mb=m.temp_size_in_bytes / mb, xla_argument_mb=m.argument_size_in_bytes / mb,
+                xla_output_mb=m.output_size_in_bytes / mb)
+
+
+def matmul_rate(n: int = 2048, repeats: int = 5) -> dict[str, float]:
+    """GFLOP/s of a jitted float32 (n, n) @ (n, n) matmul on the default JAX device."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.standard_normal((n, n), np.float32))
+    b = jnp.asarray(rng.standard_normal((n, n), np.float32))
+    f = jax.jit(jnp.matmul)
+    t = measure(lambda: f(a, b).block_until_ready(), repeats, warmup=2)
+    return dict(n=n, median_s=t["median_s"], gflops=2 * n ** 3 / t["median_s"] / 1e9)
+
+
+def load_official_class(repo: Path) -> type:
+    """The official `ADAPT` class from a checkout; its utils import argoverse.evaluation at
+    module load, which is stubbed when the argoverse package is absent."""
+    repo = Path(repo).resolve()
+    if not (repo / "model" / "adapt.py").is_file():
+        raise FileNotFoundError(f"{repo}: not an official ADAPT checkout (no model/adapt.py)")
+    try:
+        importlib.import_module("argoverse.evaluation")
+    except ImportError:
+        argo, ev = types.ModuleType("argoverse"), types.ModuleType("argoverse.evaluation")
+        ev.eval_forecasting = None
+        argo.evaluation = ev
+        sys.modules.setdefault("argoverse", argo)
+        sys.modules.setdefault("argoverse.evaluation", ev)
+    sys.path.insert(0, str(repo))
+    try:
+        return importlib.import_module("model.adapt").ADAPT
+    finally:
+        sys.path.remove(str(repo))
+
+
+def official_mapping(scene: SceneDict) -> dict[str, Any]:
+    """A SceneDict in the official model's per-scene input format (torch tensors)."""
+    import torch
+
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+    return dict(agent_data=[t(v) for v in scene["agent_data"]],
+                lane_data=[t(v) for v in scene["lane_data"]],
+                meta_info=t(scene["meta_info"].astype(np.float32)),
+                labels=t(np.transpose(scene["labels"], (1, 0, 2)).astype(np.float32)),  # (T, A, 2)
+                label_is_valid=t(scene["label_is_valid"].T.astype(np.float32)),  # (T, A)
+                consider=t(np.asarray(scene["consider"], np.int64)))
+
+
+# ------------------------------------------------------------------------------ systems
+class JaxSystem:
+    """The flax model: jitted forward, and a jitted train step with donated state."""
+
+    name = "jax"
+
+    def __init__(self, variables: dict, multi_agent: bool, lr: float, compiler_options: Optional[dict]):
+        import jax
+        import optax
+
+        from adapt_jax.interop.convert import official_config
+        from adapt_jax.loss import adapt_loss
+        from adapt_jax.model import ADAPT
+
+        self.jax = jax
+        self.model = ADAPT(official_config(multi_agent))
+        self.params = variables["params"]
+        self.multi_agent = multi_agent
+        self.tx = optax.adam(lr)
+        self.compiler_options = compiler_options or None
+        self._loss = adapt_loss
+
+        def forward(params, batch):
+            return self.model.apply({"params": params}, batch, deterministic=True)
+
+        def step(state, batch):
+            params, opt_state, i = state
+            key = jax.random.fold_in(jax.random.PRNGKey(0), i)
+
+            def loss_fn(p):
+                out = self.model.apply({"params": p}, batch, deterministic=False, rngs={"dropout": key})
+                return self._loss(out, batch, self.multi_agent)[0]
+
+            loss, grads = jax.value_and_grad(loss_fn)(params)
+            updates, opt_state = self.tx.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state, i + 1), loss
+
+        self._forward = jax.jit(forward)
+        self._step = jax.jit(step, donate_argnums=0)
+        self._compiled: dict[tuple, Any] = {}
+
+    def put(self, batch: Batch) -> Batch:
+        return self.jax.device_put(batch)
+
+    def _compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
+        t0 = time.perf_counter()
+        lowered = fn.lower(*args)
+        t1 = time.perf_counter()
+        compiled = lowered.compile(compiler_options=self.compiler_options) if self.compiler_options \
+            else lowered.compile()
+        t2 = time.perf_counter()
+        return compiled, dict(trace_lower_s=t1 - t0, compile_s=t2 - t1, flops=_flops(compiled), **_memory(compiled))
+
+    def fresh_state(self):
+        import jax.numpy as jnp
+
+        params = self.jax.tree_util.tree_map(jnp.array, self.params)  # copies: the state is donated
+        return (params, self.tx.init(params), jnp.int32(0))
+
+    def train(self, batches: Sequence[Batch], repeats: int, warmup: int) -> dict[str, Any]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # donation notes on backends that ignore it
+            state = self.fresh_state()
+            compiled, info = self._compile(self._step, state, batches[0])
+            box = [state, 0]
+
+            def one():
+                box[0], loss = compiled(box[0], batches[box[1] % len(batches)])
+                box[1] += 1
+                loss.block_until_ready()
+
+            t = measure(one, repeats, warmup)
+        return dict(t, **info)
+
+    def predictor(self, batch: Batch) -> tuple[Callable[[], Any], dict[str, float]]:
+        """A no-argument call running one forward pass on `batch` (compiled once per shape)."""
+        key = tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch))
+        if key not in self._compiled:
+            self._compiled[key] = self._compile(self._forward, self.params, batch)
+        compiled, info = self._compiled[key]
+        return (lambda: compiled(self.params, batch).trajectories.block_until_ready()), info
+
+    def losses(self, batch: Batch) -> tuple[float, np.ndarray]:
+        out = self._forward(self.params, batch)
+        return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
+
+
+class TorchSystem:
+    """The project's padded-batch torch reference (adapt_jax.interop.torch_reference)."""
+
+    name = "torch"
+
+    def __init__(self, state_dict: dict, multi_agent: bool, lr: float):
+        import torch
+
+        from adapt_jax.interop.torch_reference import TorchADAPT, batch_to_torch
+
+        self.torch, self.lr, self.to_torch = torch, lr, batch_to_torch
+        self.model = TorchADAPT(multi_agent)
+        self.sd = {k: torch.from_numpy(np.array(v)) for k, v in state_dict.items()}
+        self.model.load_state_dict(self.sd, strict=True)
+
+    def put(self, batch: Batch) -> dict:
+        return self.to_torch(batch)
+
+    def train(self, batches: Sequence[dict], repeats: int, warmup: int) -> dict[str, Any]:
+        self.model.load_state_dict(self.sd, strict=True)
+        self.model.train()
+        opt = self.torch.optim.Adam(self.model.parameters(), lr=self.lr)
+        box = [0]
+
+        def one():
+            opt.zero_grad(set_to_none=True)
+            loss = self.model.loss(batches[box[0] % len(batches)])
+            loss.backward()
+            opt.step()
+            box[0] += 1
+
+        t = measure(one, repeats, warmup)
+        self.model.load_state_dict(self.sd, strict=True)
+        self.model.eval()
+        return t
+
+    def predictor(self, batch: dict) -> tuple[Callable[[], Any], dict]:
+        self.model.eval()
+
+        def one():
+            with self.torch.inference_mode():
+                return self.model(batch)[0]
+
+        return one, {}
+
+    def losses(self, batch: dict) -> tuple[float, np.ndarray]:
+        self.model.eval()
+        with self.torch.no_grad():
+            traj, logits, _ = self.model(batch)
+            from adapt_jax.interop.torch_reference import torch_loss
+
+            return float(torch_loss(traj, logits, batch, self.model.multi_agent)), traj.numpy()
+
+
+class OfficialSystem:
+    """The authors' model, fed through its own per-scene list format."""
+
+    name = "official"
+
+    def __init__(self, repo: Path, state_dict: dict, multi_agent: bool, lr: float):
+        import torch
+
+        cls = load_official_class(repo)
+        args = types.SimpleNamespace(hidden_size=128, device=torch.device("cpu"), layer_num=3,
+                                     multi_agent=multi_agent)
+        self.torch, self.lr = torch, lr
+        self.model = cls(args)
+        self.sd = {k: torch.from_numpy(np.array(v)) for k, v in state_dict.items()}
+        self.model.load_state_dict(self.sd, strict=True)
+
+    def put(self, scenes: Sequence[SceneDict]) -> list[dict]:
+        return [official_mapping(s) for s in scenes]
+
+    def train(self, batches: Sequence[list], repeats: int, warmup: int) -> dict[str, Any]:
+        self.model.load_state_dict(self.sd, strict=True)
+        self.model.train()
+        opt = self.torch.optim.Adam(self.model.parameters(), lr=self.lr)
+        box = [0]
+
+        def one():
+            opt.zero_grad(set_to_none=True)
+            loss = self.model(batches[box[0] % len(batches)])
+            loss.backward()
+            opt.step()
+            box[0] += 1
+
+        t = measure(one, repeats, warmup)
+        self.model.load_state_dict(self.sd, strict=True)
+        self.model.eval()
+        return t
+
+    def _predict(self, mapping: list[dict]):
+        agents, _ = self.model.encode_polylines([m["agent_data"] for m in mapping],
+                                                [m["lane_data"] for m in mapping])
+        return self.model.trajectory_decoder(agents, [m["meta_info"] for m in mapping])
+
+    def predictor(self, mapping: list[dict]) -> tuple[Callable[[], Any], dict]:
+        self.model.eval()
+
+        def one():
+            with self.torch.inference_mode():
+                return self._predict(mapping)[0]
+
+        return one, {}
+
+    def losses(self, mapping: list[dict]) -> tuple[float, np.ndarray]:
+        self.model.eval()
+        with self.torch.no_grad():
+            loss = float(self.model(mapping))  # training-mode call signature, eval-mode modules
+            traj = self._predict(mapping)[0].numpy()
+        return loss, traj
+
+
+# ------------------------------------------------------------------------------ weights
+def initial_weights(multi_agent: bool, seed: int, use_torch: bool) -> tuple[dict, dict]:
+    """(flax variables, official state_dict of numpy arrays), the same weights.
+
+    With torch: the torch reference's own initialization, converted with
+    params_from_state_dict. Without: a numpy fill of the official shapes (torch's default
+    Linear init ranges, LayerNorm 1/0), converted the same way."""
+    from adapt_jax.interop.convert import official_shapes, params_from_state_dict
+
+    if use_torch:
+        import torch
+
+        from adapt_jax.interop.torch_reference import TorchADAPT
+
+        torch.manual_seed(seed)
+        sd = {k: v.detach().numpy().copy() for k, v in TorchADAPT(multi_agent).state_dict().items()}
+    else:
+        rng = np.random.default_rng(seed)
+        shapes = official_shapes(multi_agent)
+        sd = {}
+        for key, shape in shapes.items():
+            if "norm" in key:
+                sd[key] = (np.ones if key.endswith("weight") else np.zeros)(shape, np.float32)
+            else:
+                fan_in = shapes[key.rsplit(".", 1)[0] + ".weight"][1]
+                bound = 1.0 / math.sqrt(fan_in)
+                sd[key] = rng.uniform(-bound, bound, shape).astype(np.float32)
+    return params_from_state_dict(sd, multi_agent=multi_agent), sd
+
+
+# ------------------------------------------------------------------------------- config
+@dataclasses.dataclass
+class Plan:
+    """What one run measures; `quick` shrinks everything for CI."""
+
+    train_batches: tuple[int, ...] = (64, 16)
+    predict_batch: int = 64
+    latency_scene: tuple[int, int] = (20, 150)  # agents, lanes
+    scaling_agents: tuple[int, ...] = (1, 8, 32, 64, 128)
+    scaling_lanes: int = 150
+    agents: tuple[int, int] = (8, 40)
+    lanes: tuple[int, int] = (80, 200)
+    distinct_batches: int = 2  # train steps cycle over this many different batches
+    train_repeats: int = 3
+    train_warmup: int = 1
+    predict_repeats: int = 3
+    latency_repeats: int = 15
+    scaling_repeats: int = 5
+    interaction_cases: int = 64
+    interaction_batch: int = 64
+    compiler_options: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def make(cls, quick: bool, repeats: Optional[int]) -> "Plan":
+        if quick:
+            p = cls(train_batches=(4, 2), predict_batch=4, latency_scene=(8, 30),
+                    scaling_agents=(1, 4, 8), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
+                    distinct_batches=1, train_repeats=2, train_warmup=1, predict_repeats=2,
+                    latency_repeats=3, scaling_repeats=2, interaction_cases=4, interaction_batch=4,
+                    # quick runs time nothing that matters: halve XLA's compile time.
+                    compiler_options={"xla_backend_optimization_level": 0})
+        else:
+            p = cls()
+        if repeats is not None:
+            r = max(1, int(repeats))
+            p.train_repeats = p.predict_repeats = r
+            p.latency_repeats, p.scaling_repeats = max(r, 5 * r), max(r, 2 * r - 1)
+        return p
+
+
+# --------------------------------------------------------------------------------- runs
+def _ratios(res: dict[str, Any], key: str = "median_s") -> dict[str, float]:
+    """Speed-ups, each the slower system's time over the faster's label (>1: first is faster)."""
+    out = {}
+    for a, b in (("jax", "torch"), ("jax", "official"), ("torch", "official")):
+        if a in res and b in res and key in res[a] and key in res[b]:
+            out[f"{a}_speedup_vs_{b}"] = res[b][key] / res[a][key]
+    return out
+
+
+def _log(msg: str) -> None:
+    print(f"[benchmark {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+class Runner:
+    def __init__(self, plan: Plan, systems: dict[str, Any], seed: int, matmul_gflops: float):
+        self.plan, self.systems, self.seed, self.matmul_gflops = plan, systems, seed, matmul_gflops
+
+    def _inputs(self, name: str, scenes: Sequence[SceneDict], batch: Batch):
+        return self.systems[name].put(scenes if name == "official" else batch)
+
+    def train(self, scene_sets: Sequence[Sequence[SceneDict]], pad: dict[str, int],
+              batches: Optional[Sequence[Batch]] = None) -> dict[str, Any]:
+        """One entry: every system trained on the same batches (`batches`, or the scene sets
+        padded to `pad`); the official model gets the scene sets in its own format."""
+        batches = batches or [make_batch(s, pad) for s in scene_sets]
+        entry: dict[str, Any] = dict(batch_size=len(scene_sets[0]), padded_shape=pad)
+        for name, system in self.systems.items():
+            inputs = [system.put(s if name == "official" else b) for s, b in zip(scene_sets, batches)]
+            _log(f"train {name} batch {entry['batch_size']}")
+            with PeakRSS() as mem:
+                r = system.train(inputs, self.plan.train_repeats, self.plan.train_warmup)
+            r.update(mem.result, steps_per_s=1.0 / r["median_s"])
+            entry[name] = r
+            del inputs
+        flops = entry["jax"]["flops"] if "jax" in entry else float("nan")
+        for name in self.systems:
+            gf = flops / entry[name]["median_s"] / 1e9
+            entry[name].update(gflops_effective=gf, matmul_fraction=gf / self.matmul_gflops)
+        entry["ratios"] = _ratios(entry)
+        return entry
+
+    def predict(self, scenes: Sequence[SceneDict], pad: Optional[dict[str, int]], repeats: int,
+                warmup: int, label: str, batch: Optional[Batch] = None) -> dict[str, Any]:
+        batch = make_batch(scenes, pad) if batch is None else batch
+        entry: dict[str, Any] = dict(batch_size=len(scenes), padded_shape=batch.shape)
+        for name, system in self.systems.items():
+            _log(f"predict {name} {label}")
+            with PeakRSS() as mem:
+                call, info = system.predictor(self._inputs(name, scenes, batch))
+                r = measure(call, repeats, warmup)
+            r.update(info, **mem.result)
+            r["scenes_per_s"] = len(scenes) / r["median_s"]
+            entry[name] = r
+        entry["ratios"] = _ratios(entry)
+        return entry
+
+    def scaling(self) -> dict[str, Any]:
+        """Per agent count: the median of one scene-centric pass and one agent-centric loop
+        (the model re-run once per agent on the same scene, each run waited for)."""
+        p = self.plan
+        rng = np.random.default_rng(self.seed + 7)
+        out: dict[str, Any] = dict(agents=list(p.scaling_agents), lanes=p.scaling_lanes)
+        scenes = [argoverse_like_scene(rng, n, p.scaling_lanes) for n in p.scaling_agents]
+        for name, system in self.systems.items():
+            res = dict(scene_centric_s=[], agent_centric_loop_s=[], loop_over_one_pass=[])
+            for n, scene in zip(p.scaling_agents, scenes):
+                _log(f"scaling {name} {n} agents")
+                batch = make_batch([scene])
+                call, _ = system.predictor(self._inputs(name, [scene], batch))
+                one = measure(call, p.scaling_repeats, warmup=2)["median_s"]
+                t0 = time.perf_counter()
+                for _ in range(n):  # agent i as the focal agent: the same scene, the same cost
+                    call()
+                loop = time.perf_counter() - t0
+                res["scene_centric_s"].append(one)
+                res["agent_centric_loop_s"].append(loop)
+                res["loop_over_one_pass"].append(loop / one)
+            out[name] = res
+        return out
+
+
+def consistency(systems: dict[str, Any], scenes: Sequence[SceneDict]) -> dict[str, Any]:
+    """Eval-mode loss and trajectories of every system on one small batch: evidence that
+    they were given the same weights and inputs (not a parity test)."""
+    batch = make_batch(scenes)
+    real = np.asarray(batch.agent_mask)
+    out: dict[str, Any] = {}
+    ref_traj = None
+    for name, system in systems.items():
+        loss, traj = system.losses(system.put(scenes if name == "official" else batch))
+        traj = traj[:, :real.shape[1]]
+        out[f"loss_{name}"] = loss
+        if ref_traj is None:
+            ref_name, ref_traj = name, traj
+        else:
+            out[f"max_abs_traj_diff_{name}_vs_{ref_name}"] = float(np.abs(traj - ref_traj)[real].max())
+    losses = [v for k, v in out.items() if k.startswith("loss_")]
+    out["max_rel_loss_diff"] = float((max(losses) - min(losses)) / abs(losses[0]))
+    return out
+
+
+def host_costs(system: Optional[Any], scenes: Sequence[SceneDict], pad: dict[str, int],
+               torch_system: Optional[Any], official_system: Optional[Any]) -> dict[str, Any]:
+    """Host-side batching: padding one batch, moving it to the device, converting it."""
+    t = measure(lambda: make_batch(scenes, pad), 2, warmup=0)
+    batch = make_batch(scenes, pad)
+    nbytes = sum(np.asarray(v).nbytes for v in batch.values())
+    vec_bytes = np.asarray(batch.agent_vectors).nbytes + np.asarray(batch.lane_vectors).nbytes
+    out = dict(batch_size=len(scenes), collate_s=t["median_s"], batch_mb=nbytes / 2 ** 20,
+               vector_tensors_mb=vec_bytes / 2 ** 20)
+    if system is not None:
+        out["jax_device_put_s"] = measure(
+            lambda: system.jax.block_until_ready(system.put(batch)), 2, warmup=1)["median_s"]
+    if torch_system is not None:
+        out["batch_to_torch_s"] = measure(lambda: torch_system.put(batch), 2, warmup=0)["median_s"]
+    if official_system is not None:
+        out["official_mapping_s"] = measure(lambda: official_system.put(scenes), 2, warmup=0)["median_s"]
+    return out
+
+
+# ------------------------------------------------------------------------------ profile
+def profile_jax(system: JaxSystem, batch: Batch, repeats: int) -> dict[str, Any]:
+    """Where the JAX time goes at this batch: each module jitted on its own (forward, and
+    forward + backward w.r.t. params and float inputs), and measured alternatives of the
+    polyline subgraph that compute the same features (max |diff| reported)."""
+    import jax
+    import jax.numpy as jnp
+
+    from adapt_jax.model.adapt import ModelOutput
+
+    model, params, multi = system.model, system.params, system.multi_agent
+    batch = jax.device_put(batch)
+    fwd = jax.jit(lambda p, b: model.apply({"params": p}, b, deterministic=True))
+    out = fwd(params, batch)
+    agents = jax.jit(lambda p, b: model.apply({"params": p}, b.agent_vectors, b.agent_vector_mask,
+                                              method=lambda m, v, k: m.agent_subgraph(v, k)))(params, batch)
+    lanes = jax.jit(lambda p, b: model.apply({"params": p}, b.lane_vectors, b.lane_vector_mask,
+                                             method=lambda m, v, k: m.lane_subgraph(v, k)))(params, batch)
+    mixed = jax.jit(lambda p, a, l, b: model.apply(
+        {"params": p}, a, l, b.agent_mask, b.lane_mask,
+        method=lambda m, a, l, am, lm: m.interaction_module(a, l, am, lm, True)))(params, agents, lanes, batch)[0]
+
+    def sub(name):
+        return lambda p, v, k: model.apply({"params": p}, v, k, method=lambda m, v, k: getattr(m, name)(v, k))
+
+    def interaction(p, a, l, b):
+        return model.apply({"params": p}, a, l, b.agent_mask, b.lane_mask,
+                           method=lambda m, a, l, am, lm: m.interaction_module(a, l, am, lm, False),
+                           rngs={"dropout": jax.random.PRNGKey(1)})
+
+    def decoder_loss(p, a, b):
+        o = model.apply({"params": p}, a, b.meta, method=lambda m, a, mt: m.trajectory_decoder(a, mt))
+        return system._loss(ModelOutput(*o), b, multi)[0]
+
+    def scalar(f):  # a scalar of everything f returns, for the backward pass
+        return lambda *a: sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(f(*a)))
+
+    parts = {
+        "agent_subgraph": (sub("agent_subgraph"), (params, batch.agent_vectors, batch.agent_vector_mask), (0,)),
+        "lane_subgraph": (sub("lane_subgraph"), (params, batch.lane_vectors, batch.lane_vector_mask), (0,)),
+        "interaction": (interaction, (params, agents, lanes, batch), (0, 1, 2)),
+        "decoder_and_loss": (decoder_loss, (params, mixed, batch), (0, 1)),
+    }
+    res: dict[str, Any] = {}
+    for name, (f, args, argnums) in parts.items():
+        _log(f"profile {name}")
+        r = {}
+        for mode, g in (("forward", f), ("forward_backward", jax.grad(scalar(f), argnums=argnums))):
+            compiled = jax.jit(g).lower(*args).compile()
+            t = measure(lambda: jax.block_until_ready(compiled(*args)), repeats, warmup=1)
+            r[mode] = dict(median_s=t["median_s"], flops=_flops(compiled))
+        res[name] = r
+    total = sum(r["forward_backward"]["median_s"] for r in res.values())
+    for r in res.values():
+        r["share_of_forward_backward"] = r["forward_backward"]["median_s"] / total
+    res["sum_forward_backward_s"] = total
+
+    # Measured alternatives of the subgraph (same function, different arrangement).
+    res["subgraph_variants"] = {
+        "agents": _subgraph_variants(params["agent_subgraph"], batch.agent_vectors,
+                                     batch.agent_vector_mask, agents, repeats),
+        "lanes": _subgraph_variants(params["lane_subgraph"], batch.lane_vectors,
+                                    batch.lane_vector_mask, lanes, repeats),
+    }
+    del out
+    return res
+
+
+def _subgraph_variants(p: dict, vectors, mask, reference, repeats: int) -> dict[str, Any]:
+    """The polyline subgraph written four ways, each timed forward + backward (w.r.t. its
+    weights) and checked against the model's output:
+      model        as the model computes it (128-wide input, concat of the pooled feature);
+      narrow       only the input columns that are ever non-zero (layer-0 kernel rows sliced);
+      split        narrow + W·[h; pool] = W_h·h + (W_p·pool) broadcast, no concat;
+      packed       split + the real vectors packed without per-polyline padding (segment max)."""
+    import jax
+    import jax.numpy as jnp
+
+    from adapt_jax.model.mlp import LN_EPS
+
+    used = np.flatnonzero(np.any(np.asarray(vectors) != 0, axis=tuple(range(vectors.ndim - 1))))
+    cols = jnp.asarray(used)
+    depth = len(p)
+
+    def ln(x, q):
+        mu = x.mean(-1, keepdims=True)
+        var = ((x - mu) ** 2).mean(-1, keepdims=True)
+        return (x - mu) / jnp.sqrt(var + LN_EPS) * q["scale"] + q["bias"]
+
+    def mlp_hidden(x, q):  # layer1 -> LN -> ReLU
+        return jax.nn.relu(ln(x @ q["layer1"]["kernel"] + q["layer1"]["bias"], q["norm"]))
+
+    def out(h, q):
+        return h @ q["layer2"]["kernel"] + q["layer2"]["bias"]
+
+    def masked_max(x, m):
+        return jnp.max(jnp.where(m[..., None], x, -jnp.inf), axis=-2)
+
+    def model_way(p, v, m):
+        h = v
+        for i in range(depth):
+            h = out(mlp_hidden(h, p[f"layers_{i}"]), p[f"layers_{i}"])
+            pooled = jnp.maximum(masked_max(h, m), 0.0)
+            h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], -1)
+        return jnp.where(m.any(-1, keepdims=True), masked_max(h, m), 0.0)
+
+    def first_layer(p, vn):  # vn: the inputs already narrowed to the used columns
+        q = p["layers_0"]["layer1"]
+        return vn @ q["kernel"][cols] + q["bias"]
+
+    def split_way(p, v, m):
+        q0 = p["layers_0"]
+        h = out(jax.nn.relu(ln(first_layer(p, v), q0["norm"])), q0)
+        pooled = jnp.maximum(masked_max(h, m), 0.0)
+        for i in range(1, depth):
+            q = p[f"layers_{i}"]
+            k = q["layer1"]["kernel"]
+            half = h.shape[-1]
+            pre = h @ k[:half] + (pooled @ k[half:] + q["layer1"]["bias"])[..., None, :]
+            h = out(jax.nn.relu(ln(pre, q["norm"])), q)
+            pooled = jnp.maximum(masked_max(h, m), 0.0)
+        feat = jnp.concatenate([masked_max(h, m), pooled], -1)
+        return jnp.where(m.any(-1, keepdims=True), feat, 0.0)
+
+    def narrow_way(p, v, m):
+        q0 = p["layers_0"]
+        h = out(jax.nn.relu(ln(first_layer(p, v), q0["norm"])), q0)
+        pooled = jnp.maximum(masked_max(h, m), 0.0)
+        h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], -1)
+        for i in range(1, depth):
+            h = out(mlp_hidden(h, p[f"layers_{i}"]), p[f"layers_{i}"])
+            pooled = jnp.maximum(masked_max(h, m), 0.0)
+            h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], -1)
+        return jnp.where(m.any(-1, keepdims=True), masked_max(h, m), 0.0)
+
+    # Packed: real vectors only, (N, F) with a polyline id each; N padded to a multiple of 512.
+    m_np = np.asarray(mask)
+    lead = m_np.shape[:-1]
+    P = int(np.prod(lead))
+    seg_np = np.broadcast_to(np.arange(P).reshape(lead)[..., None], m_np.shape)[m_np]
+    N = len(seg_np)
+    Np = -(-N // 512) * 512
+    flat_v = np.zeros((Np, len(used)), np.float32)
+    flat_v[:N] = np.asarray(vectors)[m_np][:, used]
+    seg = jnp.asarray(np.concatenate([seg_np, np.full(Np - N, P)]).astype(np.int32))  # pad -> dummy
+    flat_v = jnp.asarray(flat_v)
+    has = jnp.asarray(m_np.any(-1).reshape(P))
+
+    def packed_way(p, fv, seg):
+        q0 = p["layers_0"]
+        k0 = q0["layer1"]["kernel"][cols]
+        h = out(jax.nn.relu(ln(fv @ k0 + q0["layer1"]["bias"], q0["norm"])), q0)
+        pooled = jnp.maximum(jax.ops.segment_max(h, seg, P + 1), 0.0)
+        for i in range(1, depth):
+            q = p[f"layers_{i}"]
+            k = q["layer1"]["kernel"]
+            half = h.shape[-1]
+            pre = h @ k[:half] + (pooled @ k[half:] + q["layer1"]["bias"])[seg]
+            h = out(jax.nn.relu(ln(pre, q["norm"])), q)
+            pooled = jnp.maximum(jax.ops.segment_max(h, seg, P + 1), 0.0)
+        feat = jnp.concatenate([jax.ops.segment_max(h, seg, P + 1), pooled], -1)[:P]
+        return jnp.where(has[:, None], feat, 0.0).reshape(*lead, -1)
+
+    narrow_v = jnp.asarray(np.asarray(vectors)[..., used])  # as a narrow input layout would store it
+    variants = {"model": (model_way, (vectors, mask)), "narrow": (narrow_way, (narrow_v, mask)),
+                "split": (split_way, (narrow_v, mask)), "packed": (packed_way, (flat_v, seg))}
+    ref = np.asarray(reference)
+    res: dict[str, Any] = dict(columns_used=used.tolist(), real_vectors=N, padded_vectors=int(m_np.size))
+    for name, (f, args) in variants.items():
+        got = np.asarray(jax.jit(f)(p, *args))
+        g = jax.jit(jax.grad(lambda p, *a: jnp.sum(f(p, *a))))
+        compiled = g.lower(p, *args).compile()
+        t = measure(lambda: jax.block_until_ready(compiled(p, *args)), repeats, warmup=1)
+        res[name] = dict(forward_backward_s=t["median_s"], flops=_flops(compiled),
+                         max_abs_diff_vs_model=float(np.abs(got - ref).max()))
+    for name in ("narrow", "split", "packed"):
+        res[name]["speedup_vs_model"] = res["model"]["forward_backward_s"] / res[name]["forward_backward_s"]
+    return res
+
+
+# -------------------------------------------------------------------------------- report
+def _fmt(x: Any, unit: str = "") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if unit == "ms":
+        return f"{1e3 * x:.1f}"
+    if isinstance(x, float):
+        return f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}"
+    return str(x)
+
+
+def table(report: dict[str, Any]) -> str:
+    """The human-readable summary printed at the end of a run (times are medians)."""
+    names = [n for n in SYSTEMS if n in report["systems"]]
+    head = ["measurement", *names, *[f"{a}/{b}" for a, b in (("jax", "torch"), ("jax", "official"),
+                                                           ("torch", "official")) if a in names and b in names]]
+    rows: list[list[str]] = []
+
+    def add(label, entry, key, unit=""):
+        if not entry:
+            return
+        vals = [_fmt(entry.get(n, {}).get(key), unit) for n in names]
+        speed = [f"{entry['ratios'][k]:.2f}x" if k in entry.get("ratios", {}) else "-"
+                 for k in (f"{a}_speedup_vs_{b}" for a, b in (("jax", "torch"), ("jax", "official"),
+                                                            ("torch", "official")) if a in names and b in names)]
+        rows.append([label, *vals, *speed])
+
+    for e in report.get("train", []):
+        add(f"train step b{e['batch_size']} (ms)", e, "median_s", "ms")
+        add(f"train steps/s b{e['batch_size']}", e, "steps_per_s")
+        add(f"train effective GFLOP/s b{e['batch_size']}", e, "gflops_effective")
+        add(f"train peak RSS growth b{e['batch_size']} (MB)", e, "rss_growth_mb")
+    pr = report.get("predict", {})
+    if "latency" in pr:
+        add(f"predict latency b1 (ms)", pr["latency"], "median_s", "ms")
+    if "throughput" in pr:
+        add(f"predict b{pr['throughput']['batch_size']} (ms)", pr["throughput"], "median_s", "ms")
+        add(f"predict scenes/s b{pr['throughput']['batch_size']}", pr["throughput"], "scenes_per_s")
+    it = report.get("interaction", {})
+    if "train" in it:
+        add(f"INTERACTION train step b{it['train']['batch_size']} (ms)", it["train"], "median_s", "ms")
+        add(f"INTERACTION predict b{it['predict']['batch_size']} (ms)", it["predict"], "median_s", "ms")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)]
+    sc = report.get("scaling")
+    if sc:
+        out.append("")
+        out.append("scaling (ms; one scene, %d lanes): agents | " % sc["lanes"] +
+                   " | ".join(f"{n} pass / {n} loop" for n in names))
+        for i, a in enumerate(sc["agents"]):
+            cells = [f"{1e3 * sc[n]['scene_centric_s'][i]:.1f} / {1e3 * sc[n]['agent_centric_loop_s'][i]:.0f}"
+                     for n in names]
+            out.append(f"  {a:>4} | " + " | ".join(cells))
+    return "\n".join(out)
+
+
+def plot_scaling(scaling: dict[str, Any], path: Path) -> None:
+    """Log-log: prediction time vs agents in the scene, one pass (solid) vs per-agent loop (dashed)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    colors = dict(jax="tab:blue", torch="tab:orange", official="tab:green")
+    labels = dict(jax="JAX", torch="torch reference", official="official PyTorch")
+    agents = scaling["agents"]
+    for name in SYSTEMS:
+        if name not in scaling:
+            continue
+        r = scaling[name]
+        ax.plot(agents, 1e3 * np.asarray(r["scene_centric_s"]), "o-", color=colors[name],
+                label=f"{labels[name]}: one scene-centric pass")
+        ax.plot(agents, 1e3 * np.asarray(r["agent_centric_loop_s"]), "s--", color=colors[name],
+                label=f"{labels[name]}: agent-centric loop (N runs)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(agents)
+    ax.set_xticklabels([str(a) for a in agents])
+    ax.set_xlabel("agents in the scene (all predicted)")
+    ax.set_ylabel("prediction time per scene (ms)")
+    ax.set_title(f"Prediction time vs agents ({scaling['lanes']} lane segments, batch 1, CPU)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def _versions() -> dict[str, str]:
+    out = dict(python=platform.python_version(), numpy=np.__version__)
+    for mod in ("jax", "jaxlib", "flax", "optax", "torch"):
+        try:
+            out[mod] = importlib.import_module(mod).__version__
+        except Exception:
+            pass
+    return out
+
+
+# ---------------------------------------------------------------------------------- main
+SECTIONS = ("train", "predict", "scaling", "interaction", "profile")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="adapt-jax benchmark", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="tiny workload for CI (< 60 s)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed repetitions per measurement")
+    ap.add_argument("--skip-torch", action="store_true", help="measure the JAX model only")
+    ap.add_argument("--official-repo", type=Path, default=None,
+                    help="checkout of the authors' ADAPT code: also measure it")
+    ap.add_argument("--out", type=Path, default=REPO_ROOT / "benchmark" / "report.json")
+    ap.add_argument("--plot", type=Path, default=None, help="scaling plot (default: beside --out)")
+    ap.add_argument("--only", default=None,
+                    help=f"comma-separated sections of {SECTIONS} (default: all but profile)")
+    ap.add_argument("--profile", action="store_true", help="add the per-module JAX profile")
+    ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
+                    help="adaptive = multi-agent (default), static = single-agent")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--data-dir", type=Path, default=None,
+                    help="data root with interaction/ (default $ADAPT_DATA_DIR or ../shared/data)")
+    return ap
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.only:
+        sections = tuple(s.strip() for s in args.only.split(",") if s.strip())
+        bad = [s for s in sections if s not in SECTIONS]
+        if bad:
+            raise SystemExit(f"--only: unknown section(s) {bad}; choose from {SECTIONS}")
+    else:
+        sections = tuple(s for s in SECTIONS if s != "profile" or args.profile)
+    if args.profile and "profile" not in sections:
+        sections += ("profile",)
+    plan = Plan.make(args.quick, args.repeats)
+    multi = args.head == "adaptive"
+    t_start = time.perf_counter()
+    load_before = os.getloadavg()
+
+    import jax
+
+    use_torch = not args.skip_torch
+    if use_torch:
+        try:
+            import torch
+        except ImportError:
+            raise SystemExit("torch is not installed: pass --skip-torch") from None
+        torch.set_num_threads(2)
+    if args.official_repo is not None and not use_torch:
+        raise SystemExit("--official-repo needs torch (drop --skip-torch)")
+
+    _log(f"sections {sections}, quick={args.quick}")
+    variables, sd = initial_weights(multi, args.seed, use_torch)
+    systems: dict[str, Any] = {"jax": JaxSystem(variables, multi, args.lr, plan.compiler_options)}
+    if use_torch:
+        systems["torch"] = TorchSystem(sd, multi, args.lr)
+    if args.official_repo is not None:
+        systems["official"] = OfficialSystem(args.official_repo, sd, multi, args.lr)
+
+    rng = np.random.default_rng(args.seed)
+    nb = plan.distinct_batches
+    train_sets = {b: [argoverse_like_scenes(rng, b, plan.agents, plan.lanes) for _ in range(nb)]
+                  for b in plan.train_batches}
+    # One padded shape per batch size: the workload's maximum sizes (one compile each).
+    pad = dict(A=plan.agents[1], Va=19, L=plan.lanes[1], Vl=9)
+    all_scenes = [s for sets in train_sets.values() for group in sets for s in group]
+
+    report: dict[str, Any] = dict(
+        meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
+                  versions=_versions(), platform=platform.platform(), cpu_count=os.cpu_count(),
+                  jax_devices=[str(d) for d in jax.devices()], torch_threads=2 if use_torch else None,
+                  quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),
+                  sections=list(sections),
+                  note="wall-clock medians on a machine shared with other jobs: concurrent load "
+                       "perturbs absolute numbers; ratios are taken in the same process"),
+        systems=list(systems),
+        workload=workload_stats(all_scenes, pad),
+    )
+    runner = Runner(plan, systems, args.seed, float("nan"))
+    report["consistency"] = consistency(systems, train_sets[plan.train_batches[-1]][0][:4])
+    _log(f"consistency {report['consistency']}")
+    report["matmul"] = matmul_rate()
+    runner.matmul_gflops = report["matmul"]["gflops"]
+
+    if "train" in sections:
+        report["train"] = [runner.train(train_sets[b], pad) for b in plan.train_batches]
+        b0 = plan.train_batches[0]
+        report["host"] = host_costs(systems["jax"], train_sets[b0][0], pad, systems.get("torch"),
+                                    systems.get("official"))
+    if "predict" in sections:
+        lat_scene = argoverse_like_scene(np.random.default_rng(args.seed + 1), *plan.latency_scene)
+        report["predict"] = dict(
+            latency=runner.predict([lat_scene], None, plan.latency_repeats, 3,
+                                   f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes"),
+            throughput=runner.predict(train_sets[plan.train_batches[0]][0][:plan.predict_batch], pad,
+                                      plan.predict_repeats, 1, f"b{plan.predict_batch}"))
+    if "scaling" in sections:
+        report["scaling"] = runner.scaling()
+        plot_path = args.plot or args.out.with_name("scaling.png")
+        plot_scaling(report["scaling"], plot_path)
+        report["scaling"]["plot"] = str(plot_path)
+    if "interaction" in sections:
+        report["interaction"] = _interaction(runner, plan, args.data_dir)
+    if "profile" in sections:
+        b0 = plan.train_batches[0]
+        report["profile"] = profile_jax(systems["jax"], make_batch(train_sets[b0][0], pad),
+                                        max(2, plan.train_repeats))
+        report["profile"]["batch_size"] = b0
+
+    report["memory"] = dict(process_maxrss_mb=_maxrss_mb())
+    report["meta"]["loadavg_before"] = list(load_before)
+    report["meta"]["loadavg_after"] = list(os.getloadavg())
+    report["total_wall_s"] = time.perf_counter() - t_start
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1, default=float) + "\n")
+    print(table(report))
+    print(f"\nwrote {args.out} ({report['total_wall_s']:.0f} s)")
+    return 0
+
+
+def _data_dir(given: Optional[Path]) -> Path:
+    if given is not None:
+        return given
+    return Path(os.environ.get("ADAPT_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
+
+
+def _interaction(runner: Runner, plan: Plan, data_dir: Optional[Path]) -> dict[str, Any]:
+    root = _data_dir(data_dir) / "interaction"
+    if not (root / "recorded_trackfiles").is_dir():
+        return dict(skipped=f"no INTERACTION recordings under {root}")
+    from adapt_jax import data
+
+    cases = interaction_cases(root, plan.interaction_cases)
+    if len(cases) < plan.interaction_batch:
+        return dict(skipped=f"only {len(cases)} usable INTERACTION cases under {root}")
+    cases = cases[:plan.interaction_batch]
+    scenes = [scene_dict_from_vectorized(vs) for vs in cases]
+    batch = data.collate(cases)  # the project's collate (padded to the batch maximum)
+    pad = dict(A=batch.shape["A"], Va=batch.shape["Va"], L=batch.shape["L"], Vl=batch.shape["Vl"])
+    same = all(np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(batch.values(), make_batch(scenes, pad).values()))
+    if not same:  # the two collates must agree, or the systems would not see the same input
+        raise AssertionError("adapt_jax.data.collate and the official-format collate disagree")
+    out = dict(source=str(root), workload=workload_stats(scenes, pad))
+    out["train"] = runner.train([scenes], pad, batches=[batch])
+    out["predict"] = runner.predict(scenes, pad, plan.predict_repeats, 1, f"INTERACTION b{len(scenes)}",
+                                    batch=batch)
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,305 @@
+"""`adapt-jax` command line (also `python -m adapt_jax`).
+
+    adapt-jax train [--config FILE] [--set key=value ...] [--workdir DIR]
+    adapt-jax eval --checkpoint DIR [--data FORMAT:PATH | --format F --input PATH] [--out FILE]
+    adapt-jax predict --checkpoint DIR --format F --input PATH --out preds.npz [--plot DIR]
+
+`convert`, `compare-torch` and `predict --official-ex-list FILE` come from
+`adapt_jax.interop.cli_commands` when that module is present. Errors print one line
+(`adapt-jax: error: ...`) and exit with status 1 (2 for usage errors); `--debug` shows the
+traceback instead.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+PROG = "adapt-jax"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _interop():
+    try:
+        from adapt_jax.interop import cli_commands  # written by the interop owner
+    except ImportError:
+        return None
+    return cli_commands
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks instead of one-line errors")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="ADAPT trajectory prediction in JAX: train, evaluate, predict.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser("train", help="train a model (resumes when the workdir has a checkpoint)")
+    p.add_argument("--config", help="config file (configs/*.py defining config(), or a config.json); "
+                                    "a bare name like 'interaction' means configs/<name>.py "
+                                    "(default: configs/synthetic.py)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set train.batch_size=32 (repeatable)")
+    p.add_argument("--workdir", help="run folder (default: runs/<config name>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_common(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint (metrics table on stdout, JSON with --out)")
+    p.add_argument("--checkpoint", required=True, help="training or converted workdir (or a step folder)")
+    p.add_argument("--which", choices=("best", "latest"), default="best")
+    p.add_argument("--data", help="FORMAT:PATH to evaluate on (default: the run's validation data)")
+    p.add_argument("--format", help="data format (with --input)")
+    p.add_argument("--input", help="data file or folder (with --format)")
+    p.add_argument("--max-scenes", type=int, help="evaluate at most this many scenes")
+    p.add_argument("--batch-size", type=int, help="default: the run's train.batch_size")
+    p.add_argument("--out", help="write the metrics as JSON here")
+    _add_common(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("predict", help="predict trajectories (world coordinates) into an .npz")
+    p.add_argument("--checkpoint", required=True, help="training or converted workdir (or a step folder)")
+    p.add_argument("--which", choices=("best", "latest"), default="best")
+    p.add_argument("--format", help="data format of --input")
+    p.add_argument("--input", help="data file or folder")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--plot", metavar="DIR", help="also write one PNG per scene (first --max-plots) here")
+    p.add_argument("--max-plots", type=int, default=20)
+    p.add_argument("--max-scenes", type=int, help="predict at most this many scenes")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--official-ex-list", metavar="FILE",
+                   help="predict an official preprocessed ex_list instead (interop)")
+    _add_common(p)
+    p.set_defaults(func=cmd_predict)
+
+    interop = _interop()
+    if interop is not None and hasattr(interop, "register"):
+        interop.register(sub)
+    return parser
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class CLIError(Exception):
+    """A one-line user error."""
+
+
+def _check_format(fmt: Optional[str]) -> str:
+    from adapt_jax.data import FORMATS
+
+    if not fmt:
+        raise CLIError("--format is required")
+    if fmt not in FORMATS:
+        raise CLIError(f"unknown data format {fmt!r}; valid formats: {', '.join(sorted(FORMATS))}")
+    return fmt
+
+
+def _check_input(path: Optional[str], fmt: str) -> Optional[str]:
+    if fmt == "synthetic":
+        return path
+    if not path:
+        raise CLIError("--input is required")
+    if not Path(path).exists():
+        raise CLIError(f"{path}: no such file or folder")
+    return path
+
+
+def _data_source(args) -> Optional[tuple[str, Optional[str]]]:
+    """(format, path) from --data FORMAT:PATH or --format/--input; None when neither."""
+    if args.data:
+        if args.format or args.input:
+            raise CLIError("give either --data FORMAT:PATH or --format/--input, not both")
+        fmt, _, path = args.data.partition(":")
+        fmt = _check_format(fmt)
+        return fmt, _check_input(path or None, fmt)
+    if args.format or args.input:
+        fmt = _check_format(args.format)
+        return fmt, _check_input(args.input, fmt)
+    return None
+
+
+def _scenes(cfg, fmt: str, path: Optional[str], max_scenes: Optional[int]):
+    """Vectorized scenes of (fmt, path) with the run's vectorization options."""
+    import dataclasses
+
+    from adapt_jax.train import _vectorized
+
+    load_options = dict(cfg.data.load_options) if fmt == cfg.data.format else {}
+    dc = dataclasses.replace(cfg.data, cache_dir=None)
+    return _vectorized(fmt, path, load_options, dc, extra_focals=False, max_scenes=max_scenes,
+                       progress=False, what=str(path or fmt))
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_train(args) -> int:
+    from adapt_jax.config import load_config, resolve_config_path
+    from adapt_jax.train import train
+
+    cfg_path = resolve_config_path(args.config)
+    cfg = load_config(cfg_path, args.overrides)
+    workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg_path.stem
+    summary = train(cfg, workdir, progress=not args.no_progress)
+    from adapt_jax.evaluate import format_table
+
+    print(format_table(summary))
+    print(f"wrote {workdir / 'eval.json'}, checkpoints in {workdir / 'checkpoints'}, plots in {workdir / 'plots'}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    import dataclasses
+
+    from adapt_jax.checkpoint import restore_for_inference
+    from adapt_jax.evaluate import evaluate, format_table, make_eval_step
+    from adapt_jax.model.adapt import ADAPT
+    from adapt_jax.train import Subset, _clean, bucket_spec, build_datasets, eval_batches
+
+    if args.batch_size is not None and args.batch_size < 1:
+        raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if not Path(args.checkpoint).exists():
+        raise CLIError(f"{args.checkpoint}: no such checkpoint folder")
+    source = _data_source(args)
+    variables, cfg = restore_for_inference(args.checkpoint, which=args.which)
+    if source is None:
+        dc = dataclasses.replace(cfg.data, max_scenes=args.max_scenes or cfg.data.max_scenes)
+        _, scenes = build_datasets(dc)
+        if args.max_scenes is not None:
+            scenes = Subset(scenes, range(min(len(scenes), args.max_scenes)))
+    else:
+        scenes = _scenes(cfg, source[0], source[1], args.max_scenes)
+    if len(scenes) == 0:
+        raise CLIError("no scenes to evaluate")
+    model = ADAPT(cfg.model)
+    step = make_eval_step(model, cfg.train.multi_agent)
+    batch_size = args.batch_size or cfg.train.batch_size
+    with eval_batches(scenes, batch_size, bucket_spec(cfg.data)) as batches:
+        res = evaluate(step, variables, batches, multi_agent=cfg.train.multi_agent)
+    out = _clean(res.to_json())
+    print(format_table(out))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    else:
+        print(json.dumps(out))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    if args.official_ex_list:
+        interop = _interop()
+        if interop is None or not hasattr(interop, "predict_official"):
+            raise CLIError("--official-ex-list needs adapt_jax.interop.cli_commands, which is not available")
+        if not Path(args.official_ex_list).exists():
+            raise CLIError(f"{args.official_ex_list}: no such file")
+        return int(interop.predict_official(args) or 0)
+    import numpy as np
+
+    from adapt_jax.checkpoint import restore_for_inference
+    from adapt_jax.data import batches as make_batches
+    from adapt_jax.evaluate import Example, make_predict_step
+    from adapt_jax.loss import scored_mask
+    from adapt_jax.model.adapt import ADAPT
+    from adapt_jax.train import bucket_spec
+
+    fmt = _check_format(args.format)
+    path = _check_input(args.input, fmt)
+    if args.batch_size < 1:
+        raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if not Path(args.checkpoint).exists():
+        raise CLIError(f"{args.checkpoint}: no such checkpoint folder")
+    variables, cfg = restore_for_inference(args.checkpoint, which=args.which)
+    scenes = _scenes(cfg, fmt, path, args.max_scenes)
+    if len(scenes) == 0:
+        raise CLIError(f"{path}: no scenes to predict")
+    step = make_predict_step(ADAPT(cfg.model))
+    multi = cfg.train.multi_agent
+    rows: dict[str, list] = {k: [] for k in ("scene_index", "agent_id", "scored", "is_focal",
+                                              "trajectories", "probabilities")}
+    scene_info: dict[str, list] = {k: [] for k in ("scenario_id", "source", "origin", "rotation")}
+    plotted = 0
+    for batch, group in make_batches(iter(scenes), args.batch_size, bucket_spec(cfg.data), with_scenes=True):
+        traj, probs = (np.asarray(x) for x in step(variables, batch))
+        scored = np.asarray(scored_mask(batch, multi))
+        for i, vs in enumerate(group):
+            s = len(scene_info["scenario_id"])
+            A = vs.num_agents
+            world = vs.to_world(traj[i, :A].astype(np.float64))  # (A, K, T, 2) world frame
+            rows["scene_index"].append(np.full(A, s, np.int64))
+            rows["agent_id"].append(np.asarray(vs.agent_ids, str))
+            rows["scored"].append(scored[i, :A])
+            rows["is_focal"].append((np.arange(A) == 0) & vs.has_focal)
+            rows["trajectories"].append(world)
+            rows["probabilities"].append(probs[i, :A])
+            scene_info["scenario_id"].append(vs.scenario_id)
+            scene_info["source"].append(vs.source)
+            scene_info["origin"].append(vs.origin)
+            scene_info["rotation"].append(vs.rotation)
+            if args.plot and plotted < args.max_plots:
+                from adapt_jax.plots import plot_scene
+                import jax
+
+                one = jax.tree.map(lambda x: np.asarray(x)[i : i + 1], batch)
+                ex = Example(one, traj[i], probs[i], scored[i], vs.name)
+                safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in vs.scenario_id)
+                plot_scene(ex, Path(args.plot) / f"{plotted:03d}_{safe}.png")
+                plotted += 1
+    out = {k: np.concatenate(v) for k, v in rows.items()}
+    out.update(scenario_id=np.asarray(scene_info["scenario_id"], str),
+               source=np.asarray(scene_info["source"], str),
+               origin=np.stack(scene_info["origin"]), rotation=np.asarray(scene_info["rotation"]))
+    out_path = Path(args.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_path, **out)
+    n_agents = len(out["scene_index"])
+    print(f"wrote {out_path}: {len(out['scenario_id'])} scenes, {n_agents} agents, "
+          f"trajectories {out['trajectories'].shape} (world coordinates)"
+          + (f"; {plotted} plots in {args.plot}" if args.plot else ""))
+    return 0
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    known = ("CLIError", "ConfigError", "CheckpointError", "DataError", "NonFiniteError")
+    return msg if type(e).__name__ in known else f"{type(e).__name__}: {msg}"
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = bool(getattr(args, "debug", False))
+    try:
+        code = args.func(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        code = 130
+    except SystemExit:
+        raise
+    except BaseException as e:  # one clear line unless --debug
+        if debug:
+            raise
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        code = 1
+    if argv is None:
+        sys.exit(code)
+    return code

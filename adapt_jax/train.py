@@ -1,0 +1,546 @@
+"""Training: optax Adam with the official step schedule, a jitted data-parallel step, the loop.
+
+    from adapt_jax.config import load_config
+    from adapt_jax.train import train
+    summary = train(load_config("configs/synthetic.py"), "runs/synthetic")
+
+Data parallelism: one `Mesh` over every device (axis "data"); each batch is sharded on its
+leading (scene) axis with `NamedSharding(mesh, P("data"))`, parameters and optimizer state
+are replicated, and XLA inserts the gradient all-reduce. The same code runs on 1 and N
+devices; the global batch size must be divisible by the device count.
+
+Multi-host: when the usual cluster variables are set (`JAX_COORDINATOR_ADDRESS` with
+`JAX_NUM_PROCESSES` and `JAX_PROCESS_ID`, or a multi-task Slurm / Open MPI job),
+`jax.distributed.initialize()` is called first. Every process then builds the same global
+batch order and feeds its own rows (`jax.make_array_from_process_local_data`); only process
+0 writes logs, config and plots (orbax coordinates the checkpoint writes). Not tested here.
+
+Resume is exact: the dropout key of step s is `fold_in(state.rng, s)`, the data order is a
+function of (seed, epoch, position) and the checkpoint stores the iterator position, so a
+run stopped and resumed ends with the same parameters as one that was never interrupted.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import time
+import warnings
+import zlib
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tqdm.auto import tqdm
+
+from adapt_jax import data as data_lib
+from adapt_jax.batch import Batch, empty_batch
+from adapt_jax.config import Config, ConfigError, DataConfig, TrainConfig, config_diff, save_config
+from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedScene
+from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, random_scale
+from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
+from adapt_jax.loss import adapt_loss
+from adapt_jax.model.adapt import ADAPT
+
+# Keys that may change between a run and its resume (they do not alter the trajectory of
+# the parameters up to the step already reached).
+RESUMABLE_KEYS = {"train.num_steps", "train.log_every", "train.eval_every", "train.eval_batches",
+                  "train.checkpoint_every", "train.keep_last", "train.time_budget_s",
+                  "train.num_plots", "data.prefetch", "data.cache_dir"}
+
+
+class NonFiniteError(RuntimeError):
+    """The loss or the gradient norm became NaN/inf; the bad state was not saved."""
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # () int32: optimizer steps taken
+    params: Any
+    opt_state: Any
+    rng: jax.Array  # (2,) uint32 base key; step s uses fold_in(rng, s)
+
+
+# --------------------------------------------------------------------------- optimizer
+
+
+def lr_schedule(tc: TrainConfig) -> optax.Schedule:
+    """learning_rate, multiplied by `gamma` from step floor(m * num_steps) on, for each m in
+    `milestones` (official: x0.15 at 70 % and again at 90 %)."""
+    scales: dict[int, float] = {}
+    for m in tc.milestones:
+        b = int(m * tc.num_steps)
+        scales[b] = scales.get(b, 1.0) * tc.gamma  # coinciding milestones compound
+    return optax.piecewise_constant_schedule(tc.learning_rate, scales)
+
+
+def make_optimizer(tc: TrainConfig) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    schedule = lr_schedule(tc)
+    return optax.adam(schedule), schedule
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def maybe_initialize_distributed() -> bool:
+    """Calls `jax.distributed.initialize()` when cluster variables announce several
+    processes; returns whether it did. Must run before any JAX computation."""
+    env = os.environ
+    multi = ("JAX_COORDINATOR_ADDRESS" in env
+             or int(env.get("SLURM_NTASKS", "1") or 1) > 1 and "SLURM_JOB_ID" in env
+             or int(env.get("OMPI_COMM_WORLD_SIZE", "1") or 1) > 1)
+    if not multi:
+        return False
+    kwargs = {}
+    if "JAX_COORDINATOR_ADDRESS" in env:
+        kwargs = dict(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+                      num_processes=int(env["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in env else None,
+                      process_id=int(env["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in env else None)
+    try:
+        jax.distributed.initialize(**kwargs)
+    except RuntimeError as e:  # already initialized (e.g. by the caller)
+        if "already" not in str(e).lower():
+            raise
+    return True
+
+
+def make_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
+    """A 1-D mesh (axis "data") over `devices` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def check_batch_size(batch_size: int, mesh: Mesh, what: str = "train.batch_size") -> None:
+    n = mesh.devices.size
+    if batch_size % n:
+        raise ConfigError(f"{what}={batch_size} is not divisible by the {n} devices; "
+                          f"use a multiple of {n} (e.g. --set {what}={n * max(1, round(batch_size / n))})")
+
+
+def batch_putter(mesh: Mesh) -> Callable[[Batch], Batch]:
+    """A function placing a host (numpy) batch on the mesh, sharded on its leading axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    if jax.process_count() == 1:
+        return lambda batch: jax.device_put(batch, sharding)
+    n, pid = jax.process_count(), jax.process_index()
+
+    def put(batch: Batch) -> Batch:
+        def local(x):
+            x = np.asarray(x)
+            rows = x.shape[0] // n
+            return jax.make_array_from_process_local_data(sharding, x[pid * rows : (pid + 1) * rows], x.shape)
+
+        return jax.tree.map(local, batch)
+
+    return put
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+# --------------------------------------------------------------------------- state and step
+
+
+def init_params(model: ADAPT, key: jax.Array) -> dict:
+    """Trainable parameters of `model` (the "official" collection is left out)."""
+    sample = empty_batch(1, 1, 1, 1, 1, model.config.num_future)
+    return model.init({"params": key}, sample)["params"]
+
+
+def init_state(model: ADAPT, tx: optax.GradientTransformation, seed: int, mesh: Optional[Mesh] = None) -> TrainState:
+    """Fresh state: params from fold_in(PRNGKey(seed), 0), dropout base key fold_in(..., 1)."""
+    root = jax.random.PRNGKey(seed)
+    params = init_params(model, jax.random.fold_in(root, 0))
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
+                       rng=jax.random.fold_in(root, 1))
+    return replicate(state, mesh) if mesh is not None else state
+
+
+def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: optax.Schedule,
+                    multi_agent: bool, mesh: Optional[Mesh] = None):
+    """The jitted `train_step(state, batch) -> (state, metrics)`; the input state is donated.
+
+    metrics: loss, loss_reg, loss_cls, loss_end, grad_norm, lr (of this step) and finite.
+    When the loss or the gradient norm is not finite the returned state is the input state
+    unchanged (`finite` False): the caller stops, and nothing bad can be saved."""
+
+    def train_step(state: TrainState, batch: Batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+
+        def loss_fn(params):
+            out = model.apply({"params": params}, batch, deterministic=False, rngs={"dropout": rng})
+            return adapt_loss(out, batch, multi_agent)
+
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        grad_norm = optax.global_norm(grads)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, state)
+        metrics = dict(loss=loss, loss_reg=terms["reg"], loss_cls=terms["cls"], loss_end=terms["end"],
+                       grad_norm=grad_norm, lr=jnp.asarray(schedule(state.step), jnp.float32),
+                       finite=finite)
+        return new, metrics
+
+    if mesh is None:
+        return jax.jit(train_step, donate_argnums=0)
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    return jax.jit(train_step, donate_argnums=0, in_shardings=(repl, data), out_shardings=(repl, repl))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_steps(model_cfg, tc: TrainConfig, mesh: Optional[Mesh]):
+    """(model, tx, train_step, eval_step) for a config, built once per process: runs of the
+    same config (e.g. a resume in the same process) reuse the compiled steps. Only fields
+    that shape the computation are part of the key."""
+    model = ADAPT(model_cfg)
+    tx, schedule = make_optimizer(tc)
+    return (model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh),
+            make_eval_step(model, tc.multi_agent, mesh))
+
+
+def _step_key(tc: TrainConfig) -> TrainConfig:
+    """`tc` with the fields that do not change the compiled steps set to defaults."""
+    return TrainConfig(learning_rate=tc.learning_rate, num_steps=tc.num_steps, milestones=tc.milestones,
+                       gamma=tc.gamma, multi_agent=tc.multi_agent)
+
+
+# --------------------------------------------------------------------------- data
+
+
+def bucket_spec(dc: DataConfig) -> BucketSpec:
+    return BucketSpec(agents=dc.agent_buckets, lanes=dc.lane_buckets, grow=dc.grow_buckets)
+
+
+def vectorize_options(dc: DataConfig) -> dict:
+    return dict(frame=dc.frame, max_lane_distance=dc.max_lane_distance, lane_metric=dc.lane_metric)
+
+
+class Subset(Sequence[VectorizedScene]):
+    """Scenes `indices` of a random-access dataset."""
+
+    def __init__(self, base: Sequence[VectorizedScene], indices: Sequence[int]):
+        self.base, self.indices = base, np.asarray(indices, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> VectorizedScene:  # type: ignore[override]
+        return self.base[int(self.indices[i])]
+
+
+def _vectorized(format: str, path, load_options: dict, dc: DataConfig, *, extra_focals: bool,
+                max_scenes: Optional[int], progress: bool, what: str) -> Sequence[VectorizedScene]:
+    """Vectorized scenes of one source, from the cache (built on first use) or in memory."""
+    vopts = vectorize_options(dc)
+    if dc.cache_dir is not None:
+        ds: Sequence[VectorizedScene] = data_lib.cached(
+            format, path, dc.cache_dir, load_options=load_options, vectorize_options=vopts,
+            extra_focals=extra_focals, progress=progress)
+        return Subset(ds, range(min(len(ds), max_scenes))) if max_scenes is not None else ds
+    out: list[VectorizedScene] = []
+    failures = 0
+    scenes = data_lib.load(format, path, **load_options)
+    bar = tqdm(scenes, desc=f"loading {what}", unit="scene", disable=not progress, leave=False)
+    for n, scene in enumerate(bar):
+        if max_scenes is not None and n >= max_scenes:
+            break
+        for j in [None] + (extra_focal_indices(scene) if extra_focals else []):
+            try:
+                out.append(data_lib.vectorize(scene, focal=j, **vopts))
+            except DataError as e:
+                failures += 1
+                warnings.warn(f"skipped: {e}", stacklevel=2)
+    bar.close()
+    if failures:
+        warnings.warn(f"{failures} scene(s) of {path or format} could not be vectorized", stacklevel=2)
+    return out
+
+
+def _is_val(scenario_id: str, fraction: float) -> bool:
+    """Deterministic hold-out by scenario id (all samples of a scene land on one side)."""
+    return zlib.crc32(scenario_id.encode()) % 10_000 < fraction * 10_000
+
+
+def _split(ds: Sequence[VectorizedScene], fraction: float) -> tuple[Subset, Subset]:
+    flags = np.array([_is_val(ds[i].scenario_id, fraction) for i in range(len(ds))], bool)
+    return Subset(ds, np.flatnonzero(~flags)), Subset(ds, np.flatnonzero(flags))
+
+
+def build_datasets(dc: DataConfig, *, progress: bool = False
+                   ) -> tuple[Sequence[VectorizedScene], Sequence[VectorizedScene]]:
+    """(train, val) vectorized scenes of `dc`.
+
+    synthetic: scenes 0..num_train-1 of `synthetic_seed` for training, the next num_val for
+    validation. Otherwise `path` for training and `val_path` for validation; without
+    `val_path` the INTERACTION reader's file split is used ("train"/"val"), and for the
+    other formats a deterministic `val_fraction` of the scenes (by scenario id)."""
+    common = dict(max_scenes=dc.max_scenes, progress=progress)
+    if dc.format != "synthetic" and dc.path is None:
+        raise ConfigError(f"data.path is required for format {dc.format!r} (e.g. --set data.path=DIR)")
+    if dc.format == "synthetic":
+        base = dict(dc.load_options, seed=dc.synthetic_seed)
+        train = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_train, start=0), dc,
+                            extra_focals=dc.extra_focals, what="train", **common)
+        val = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_val, start=dc.num_train), dc,
+                          extra_focals=False, what="val", **common)
+    elif dc.val_path is not None:
+        train = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=dc.extra_focals,
+                            what="train", **common)
+        val = _vectorized(dc.format, dc.val_path, dict(dc.load_options), dc, extra_focals=False,
+                          what="val", **common)
+    elif dc.format == "interaction":
+        opts = dict(dc.load_options, val_fraction=dc.val_fraction)
+        train = _vectorized(dc.format, dc.path, dict(opts, split="train"), dc,
+                            extra_focals=dc.extra_focals, what="train", **common)
+        val = _vectorized(dc.format, dc.path, dict(opts, split="val"), dc, extra_focals=False,
+                          what="val", **common)
+    else:
+        train_all = _vectorized(dc.format, dc.path, dict(dc.load_options), dc,
+                                extra_focals=dc.extra_focals, what="scenes", **common)
+        train, _ = _split(train_all, dc.val_fraction)
+        plain = train_all if not dc.extra_focals else _vectorized(
+            dc.format, dc.path, dict(dc.load_options), dc, extra_focals=False, what="val", **common)
+        _, val = _split(plain, dc.val_fraction)
+    if len(train) == 0:
+        raise DataError(dc.path or dc.format, "no training scenes")
+    if len(val) == 0:
+        raise DataError(dc.val_path or dc.path or dc.format,
+                        "no validation scenes (set data.val_path or a larger data.val_fraction)")
+    return train, val
+
+
+def make_augment(dc: DataConfig) -> Optional[Callable]:
+    """The training augmentation of `dc` as `augment(vs, rng) -> vs`, or None."""
+    if not (dc.augment_scale or dc.augment_drop_static):
+        return None
+
+    def augment(vs: VectorizedScene, rng: np.random.Generator) -> VectorizedScene:
+        if dc.augment_drop_static:
+            vs = drop_static_agents(vs, rng)
+        if dc.augment_scale:
+            vs = random_scale(vs, rng)
+        return vs
+
+    return augment
+
+
+def eval_batches(dataset: Sequence[VectorizedScene], batch_size: int, spec: BucketSpec) -> PrefetchIterator:
+    """One pass over `dataset` in order (the last batch padded), no augmentation; yields
+    (batch, scenes)."""
+    return PrefetchIterator(dataset, batch_size, spec, shuffle=False, epochs=1, prefetch=2,
+                            with_scenes=True)
+
+
+# --------------------------------------------------------------------------- logging
+
+
+class JsonlLog:
+    """Appends one JSON object per line to `path` (only on process 0)."""
+
+    def __init__(self, path: Path, enabled: bool = True):
+        self.path, self.enabled = Path(path), enabled
+
+    def truncate_after(self, step: int) -> None:
+        """Drops records past `step` (a resumed run redoes those steps)."""
+        if not self.enabled or not self.path.exists():
+            return
+        keep = []
+        for line in self.path.read_text().splitlines():
+            try:
+                if json.loads(line).get("step", 0) <= step:
+                    keep.append(line)
+            except ValueError:
+                continue
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text("".join(l + "\n" for l in keep))
+        os.replace(tmp, self.path)
+
+    def write(self, record: dict) -> None:
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record, default=_json_default) + "\n")
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def _clean(d: dict) -> dict:
+    """NaN/inf -> None so that the JSON is standard."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _clean(v)
+        elif isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+        else:
+            out[k] = v
+    return out
+
+
+# --------------------------------------------------------------------------- loop
+
+
+def _check_resume_config(workdir: Path, cfg: Config) -> None:
+    from adapt_jax.config import read_config_file
+
+    saved_path = workdir / "config.json"
+    if not saved_path.exists():
+        return
+    saved = read_config_file(saved_path)
+    diff = {k: v for k, v in config_diff(saved, cfg).items() if k not in RESUMABLE_KEYS}
+    if diff:
+        shown = "; ".join(f"{k}: {a!r} in the run, {b!r} now" for k, (a, b) in list(diff.items())[:4])
+        raise ConfigError(f"{workdir} holds a run with a different config ({shown}); "
+                          f"resume with the same config or use another --workdir")
+
+
+def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[int] = None) -> dict:
+    """Trains `cfg` in `workdir` (resuming from its latest checkpoint, if any) and returns
+    the final evaluation (the content of workdir/eval.json).
+
+    Writes workdir/config.json, log.jsonl (train and validation records), checkpoints/
+    (last `keep_last`), best/ (best `best_metric`), eval.json and plots/*.png.
+    `stop_after`: return right after that global step without saving or evaluating, as if
+    the process were killed there (tests of the resume)."""
+    from adapt_jax import plots
+    from adapt_jax.checkpoint import Checkpointer
+
+    maybe_initialize_distributed()
+    tc, dc = cfg.train, cfg.data
+    workdir = Path(workdir)
+    primary = jax.process_index() == 0
+    workdir.mkdir(parents=True, exist_ok=True)
+    mesh = make_mesh()
+    check_batch_size(tc.batch_size, mesh)
+
+    ckpt = Checkpointer(workdir, keep_last=tc.keep_last)
+    resuming = ckpt.latest_step() is not None
+    if resuming:
+        _check_resume_config(workdir, cfg)
+    if primary:
+        save_config(cfg, workdir / "config.json")
+
+    train_ds, val_ds = build_datasets(dc, progress=progress)
+    spec = bucket_spec(dc)
+    model, tx, step_fn, eval_step = compiled_steps(cfg.model, _step_key(tc), mesh)
+    state = init_state(model, tx, tc.seed, mesh)
+    drop_last = len(train_ds) >= tc.batch_size
+    it = PrefetchIterator(train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
+                          augment=make_augment(dc), prefetch=dc.prefetch)
+    log = JsonlLog(workdir / "log.jsonl", enabled=primary)
+    best: Optional[float] = None
+    elapsed0 = 0.0
+    if resuming:
+        state, meta = ckpt.restore(state)
+        it.restore(meta["data"])
+        best = meta.get("best")
+        elapsed0 = float(meta.get("elapsed_s", 0.0))
+        log.truncate_after(int(state.step))
+    else:
+        log.truncate_after(-1)
+
+    put = batch_putter(mesh)
+
+    def run_eval(max_batches: Optional[int], num_examples: int = 0) -> EvalResult:
+        with eval_batches(val_ds, tc.batch_size, spec) as batches:
+            return evaluate(eval_step, {"params": state.params}, batches, multi_agent=tc.multi_agent,
+                            put=put, max_batches=max_batches, num_examples=num_examples)
+
+    step = int(state.step)
+    start_step, t_start = step, time.perf_counter()
+    last_val: dict = {}
+
+    def meta() -> dict:
+        return dict(step=step, rng=np.asarray(jax.device_get(state.rng)).tolist(), data=it.state(),
+                    val=_clean(last_val), best=best, best_metric=tc.best_metric,
+                    elapsed_s=elapsed0 + time.perf_counter() - t_start)
+
+    window: list[dict] = []
+    bar = tqdm(total=tc.num_steps, initial=step, unit="step", desc="train", disable=not (progress and primary),
+               dynamic_ncols=True)
+    try:
+        while step < tc.num_steps:
+            batch = put(next(it))
+            state, m = step_fn(state, batch)
+            m = jax.device_get(m)
+            if not bool(m["finite"]):
+                what = "loss" if not math.isfinite(float(m["loss"])) else "gradient norm"
+                ckpt.wait()
+                last = ckpt.latest_path()
+                raise NonFiniteError(f"non-finite {what} at step {step + 1}; last good checkpoint: "
+                                     f"{last if last is not None else 'none'}")
+            step += 1
+            window.append({k: float(v) for k, v in m.items() if k != "finite"})
+            bar.update(1)
+            if step % tc.log_every == 0 or step == tc.num_steps:
+                mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                mean["lr"] = window[-1]["lr"]
+                rate = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
+                log.write(dict(kind="train", step=step, time_s=elapsed0 + time.perf_counter() - t_start,
+                               steps_per_s=rate, **mean))
+                bar.set_postfix(loss=f"{mean['loss']:.3f}", lr=f"{mean['lr']:.1e}")
+                window = []
+            over_budget = (tc.time_budget_s is not None
+                           and elapsed0 + time.perf_counter() - t_start >= tc.time_budget_s)
+            if tc.eval_every and step % tc.eval_every == 0 and step < tc.num_steps and not over_budget:
+                res = run_eval(tc.eval_batches)
+                last_val = dict(res.metrics, val_loss=res.loss)
+                log.write(dict(kind="val", step=step, **_clean(last_val)))
+                best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
+            if step % tc.checkpoint_every == 0 or step == tc.num_steps or over_budget:
+                ckpt.save(state, meta())
+            if stop_after is not None and step >= stop_after:
+                ckpt.wait()
+                return {"stopped_at": step}
+            if over_budget:
+                bar.write(f"time budget of {tc.time_budget_s:.0f} s reached at step {step}")
+                break
+        bar.close()
+        if int(ckpt.latest_step() or -1) != step:  # e.g. a resumed run that was already done
+            ckpt.save(state, meta())
+        res = run_eval(None, num_examples=tc.num_plots)
+        last_val = dict(res.metrics, val_loss=res.loss)
+        log.write(dict(kind="val", step=step, final=True, **_clean(last_val)))
+        best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
+        summary = _clean(res.to_json())
+        if primary:
+            _write_json(workdir / "eval.json", summary)
+            plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
+        return summary
+    finally:
+        bar.close()
+        it.close()
+        ckpt.close()
+
+
+def _maybe_save_best(ckpt, state: TrainState, val: dict, best: Optional[float], tc: TrainConfig,
+                     step: int, meta: Callable[[], dict]) -> Optional[float]:
+    value = val.get(tc.best_metric)
+    if value is None or not math.isfinite(value):
+        return best
+    if best is None or value < best:
+        best = float(value)
+        m = meta()
+        m["best"] = best
+        ckpt.save_best(state.params, m)
+    return best
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)

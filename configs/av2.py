@@ -1,0 +1,36 @@
+"""Argoverse 2 motion forecasting (multi-agent, scene frame, adaptive head): 50 observed
+and 60 future steps, scored agents as the benchmark marks them.
+
+Data: $ADAPT_DATA_DIR/av2/train and av2/val (default ../shared/data next to the
+repository); point data.path / data.val_path at a full release to train for real.
+"""
+import os
+from pathlib import Path
+
+from adapt_jax.config import Config, DataConfig, TrainConfig
+from adapt_jax.model.adapt import ModelConfig
+
+DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def config() -> Config:
+    return Config(
+        model=ModelConfig(head="adaptive", num_future=60),
+        data=DataConfig(
+            format="av2",
+            path=str(DATA / "av2" / "train"),
+            val_path=str(DATA / "av2" / "val"),
+            load_options={"window": "native", "scored": "file"},
+            frame="scene",
+            cache_dir="runs/cache",
+        ),
+        train=TrainConfig(
+            batch_size=64,
+            learning_rate=2e-4,
+            num_steps=100000,
+            multi_agent=True,
+            eval_every=2000,
+            eval_batches=50,
+            checkpoint_every=2000,
+        ),
+    )
