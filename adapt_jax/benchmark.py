@@ -342,26 +342,38 @@ class JaxSystem:
         def forward(params, batch):
             return self.model.apply({"params": params}, batch, deterministic=True)
 
+        self._forward = jax.jit(forward)
+        self._step = self.make_step("threefry2x32")
+        self._compiled: dict[tuple, Any] = {}
+
+    def make_step(self, dropout_prng: Optional[str]):
+        """The jitted train step (state donated). `dropout_prng`: the key implementation the
+        attention dropout draws from ("threefry2x32" is JAX's default), or None for no
+        dropout (a profiling variant only)."""
+        jax, optax = self.jax, importlib.import_module("optax")
+
         def step(state, batch):
             params, opt_state, i = state
-            key = jax.random.fold_in(jax.random.PRNGKey(0), i)
+            rngs = {}
+            if dropout_prng is not None:
+                rngs = {"dropout": jax.random.fold_in(jax.random.key(0, impl=dropout_prng), i)}
 
             def loss_fn(p):
-                out = self.model.apply({"params": p}, batch, deterministic=False, rngs={"dropout": key})
+                out = self.model.apply({"params": p}, batch, deterministic=dropout_prng is None, rngs=rngs)
                 return self._loss(out, batch, self.multi_agent)[0]
 
             loss, grads = jax.value_and_grad(loss_fn)(params)
             updates, opt_state = self.tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state, i + 1), loss
 
-        self._forward = jax.jit(forward)
-        self._step = jax.jit(step, donate_argnums=0)
-        self._compiled: dict[tuple, Any] = {}
+        return jax.jit(step, donate_argnums=0)
 
     def put(self, batch: Batch) -> Batch:
         return self.jax.device_put(batch)
 
-    def _compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
+    def compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
+        """AOT-compiles `fn` for `args`; -> (compiled, trace/lower and compile seconds,
+        XLA's FLOP count and memory sizes)."""
         t0 = time.perf_counter()
         lowered = fn.lower(*args)
         t1 = time.perf_counter()
@@ -376,31 +388,39 @@ class JaxSystem:
         params = self.jax.tree_util.tree_map(jnp.array, self.params)  # copies: the state is donated
         return (params, self.tx.init(params), jnp.int32(0))
 
-    def train(self, batches: Sequence[Batch], repeats: int, warmup: int) -> dict[str, Any]:
+    def stepper(self, batches: Sequence[Batch], step=None) -> tuple[Callable[[], Any], dict[str, float]]:
+        """A no-argument call running one train step (cycling over `batches`), compiled now."""
+        state = self.fresh_state()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # donation notes on backends that ignore it
-            state = self.fresh_state()
-            compiled, info = self._compile(self._step, state, batches[0])
-            box = [state, 0]
+            compiled, info = self.compile(step or self._step, state, batches[0])
+        box = [state, 0]
 
-            def one():
-                box[0], loss = compiled(box[0], batches[box[1] % len(batches)])
-                box[1] += 1
-                loss.block_until_ready()
+        def one():
+            box[0], loss = compiled(box[0], batches[box[1] % len(batches)])
+            box[1] += 1
+            return loss.block_until_ready()
 
-            t = measure(one, repeats, warmup)
-        return dict(t, **info)
+        one.compiled = compiled  # type: ignore[attr-defined]
+        return one, info
+
+    def train(self, batches: Sequence[Batch], repeats: int, warmup: int) -> dict[str, Any]:
+        one, info = self.stepper(batches)
+        return dict(measure(one, repeats, warmup), **info)
+
+    def _forward_compiled(self, batch: Batch) -> tuple[Any, dict[str, float]]:
+        key = tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch))
+        if key not in self._compiled:  # once per shape
+            self._compiled[key] = self.compile(self._forward, self.params, batch)
+        return self._compiled[key]
 
     def predictor(self, batch: Batch) -> tuple[Callable[[], Any], dict[str, float]]:
-        """A no-argument call running one forward pass on `batch` (compiled once per shape)."""
-        key = tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch))
-        if key not in self._compiled:
-            self._compiled[key] = self._compile(self._forward, self.params, batch)
-        compiled, info = self._compiled[key]
+        """A no-argument call running one forward pass on `batch`."""
+        compiled, info = self._forward_compiled(batch)
         return (lambda: compiled(self.params, batch).trajectories.block_until_ready()), info
 
     def losses(self, batch: Batch) -> tuple[float, np.ndarray]:
-        out = self._forward(self.params, batch)
+        out = self._forward_compiled(batch)[0](self.params, batch)
         return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
 
 

@@ -40,7 +40,9 @@ def _manager(directory: Path, max_to_keep: Optional[int], create: bool = True) -
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False,
         cleanup_tmp_directories=create)
-    return ocp.CheckpointManager(directory.absolute(), options=options, item_names=ITEMS)
+    handlers = {name: ocp.JsonCheckpointHandler() if name == "meta" else ocp.StandardCheckpointHandler()
+                for name in ITEMS}
+    return ocp.CheckpointManager(directory.absolute(), options=options, item_handlers=handlers)
 
 
 def _has_steps(directory: Path) -> bool:

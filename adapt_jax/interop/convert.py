@@ -96,14 +96,15 @@ def params_from_state_dict(sd: Mapping[str, Any], *, multi_agent: bool) -> dict:
         flat[fpath] = jnp.asarray(value)
     if missing or unexpected or bad_shape:
         head = "adaptive (multi-agent)" if multi_agent else "static (single-agent)"
-        lines = [f"state_dict does not match the official {head} ADAPT model:"]
+        problems = []
         if missing:
-            lines.append(f"  missing keys ({len(missing)}): {', '.join(missing)}")
+            problems.append(f"missing keys ({len(missing)}): {', '.join(missing)}")
         if unexpected:
-            lines.append(f"  unexpected keys ({len(unexpected)}): {', '.join(unexpected)}")
+            problems.append(f"unexpected keys ({len(unexpected)}): {', '.join(unexpected)}")
         if bad_shape:
-            lines.append(f"  wrong shapes ({len(bad_shape)}): {'; '.join(bad_shape)}")
-        raise StateDictError("\n".join(lines))
+            problems.append(f"wrong shapes ({len(bad_shape)}): {', '.join(bad_shape)}")
+        raise StateDictError(f"state_dict does not match the official {head} ADAPT model: "
+                             + "; ".join(problems))
     return traverse_util.unflatten_dict(flat)
 
 
