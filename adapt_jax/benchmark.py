@@ -150,6 +150,8 @@ def interaction_cases(root: Path, n: int) -> list[Any]:
                 if len(got) == per:
                     break
             picked.append(got)
+            if sum(map(len, picked)) >= n:
+                break
     flat = [vs for group in itertools.zip_longest(*picked) for vs in group if vs is not None]
     return flat[:n]
 
@@ -587,16 +589,21 @@ class Plan:
     scaling_repeats: int = 5
     interaction_cases: int = 64
     interaction_batch: int = 64
+    profile_batch: int = 16
+    common_pad: bool = False  # pad every multi-scene batch to one shape (one compile each)
     compiler_options: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
     def make(cls, quick: bool, repeats: Optional[int]) -> "Plan":
         if quick:
-            p = cls(train_batches=(4, 2), predict_batch=4, latency_scene=(8, 30),
-                    scaling_agents=(1, 4, 8), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
+            # One train batch size, and every batch (synthetic and INTERACTION) padded to one
+            # shape, so that XLA compiles 1 train step and 3 forwards; quick runs time nothing
+            # that matters, so XLA's backend optimizations are also off (half the compile time).
+            p = cls(train_batches=(2,), predict_batch=2, latency_scene=(8, 30),
+                    scaling_agents=(1, 8), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
                     distinct_batches=1, train_repeats=2, train_warmup=1, predict_repeats=2,
-                    latency_repeats=3, scaling_repeats=2, interaction_cases=4, interaction_batch=4,
-                    # quick runs time nothing that matters: halve XLA's compile time.
+                    latency_repeats=3, scaling_repeats=2, interaction_cases=2, interaction_batch=2,
+                    profile_batch=2, common_pad=True,
                     compiler_options={"xla_backend_optimization_level": 0})
         else:
             p = cls()
@@ -689,21 +696,24 @@ class Runner:
         return out
 
 
-def consistency(systems: dict[str, Any], scenes: Sequence[SceneDict]) -> dict[str, Any]:
-    """Eval-mode loss and trajectories of every system on one small batch: evidence that
-    they were given the same weights and inputs (not a parity test)."""
-    batch = make_batch(scenes)
-    real = np.asarray(batch.agent_mask)
+def consistency(systems: dict[str, Any], scenes: Sequence[SceneDict],
+                pad: Optional[dict[str, int]] = None) -> dict[str, Any]:
+    """Eval-mode loss and trajectories of every system on one batch: evidence that they
+    were given the same weights and inputs (not a parity test)."""
+    batch = make_batch(scenes, pad)
+    real = np.asarray(batch.agent_mask)  # (B, A)
+    n_real = max(len(s["agent_data"]) for s in scenes)  # the official output has this many slots
     out: dict[str, Any] = {}
-    ref_traj = None
+    ref_name, ref_traj = None, None
     for name, system in systems.items():
         loss, traj = system.losses(system.put(scenes if name == "official" else batch))
-        traj = traj[:, :real.shape[1]]
+        traj = traj[:, :n_real]  # (B, A', K, T, 2)
         out[f"loss_{name}"] = loss
         if ref_traj is None:
             ref_name, ref_traj = name, traj
         else:
-            out[f"max_abs_traj_diff_{name}_vs_{ref_name}"] = float(np.abs(traj - ref_traj)[real].max())
+            out[f"max_abs_traj_diff_{name}_vs_{ref_name}"] = float(
+                np.abs(traj - ref_traj)[real[:, :n_real]].max())
     losses = [v for k, v in out.items() if k.startswith("loss_")]
     out["max_rel_loss_diff"] = float((max(losses) - min(losses)) / abs(losses[0]))
     return out
@@ -729,70 +739,134 @@ def host_costs(system: Optional[Any], scenes: Sequence[SceneDict], pad: dict[str
 
 
 # ------------------------------------------------------------------------------ profile
-def profile_jax(system: JaxSystem, batch: Batch, repeats: int) -> dict[str, Any]:
-    """Where the JAX time goes at this batch: each module jitted on its own (forward, and
-    forward + backward w.r.t. params and float inputs), and measured alternatives of the
-    polyline subgraph that compute the same features (max |diff| reported)."""
+_MODULES = ("agent_subgraph", "lane_subgraph", "interaction_module", "trajectory_decoder")
+
+
+def _hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """HLO instruction name -> the JAX op_name in its metadata (e.g.
+    "jit(step)/transpose(jvp(ADAPT))/lane_subgraph/layers_0/norm/mul")."""
+    import re
+
+    pat = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name="([^"]*)"')
+    return {m.group(1): m.group(2) for m in map(pat.match, hlo_text.splitlines()) if m}
+
+
+def classify_op(op_name: str, instr: str) -> tuple[str, str, str]:
+    """-> (module, pass, kind) of one XLA op, from its JAX op_name and HLO instruction name."""
+    import re
+
+    op = op_name
+    module = next((m for m in _MODULES if f"/{m}/" in op or op.endswith(f"/{m}")), None)
+    if module == "interaction_module":
+        m = re.search(r"interaction_module/(LA|LL|AL|AA)_\d", op)
+        module = f"interaction_module/{m.group(1)}" if m else module
+    if module is None:
+        module = "loss" if "jvp(" in op else "optimizer (adam)" if op else "unattributed"
+    direction = "backward" if "transpose(" in op else "forward" if ("jvp(" in op or "ADAPT" in op) else "update"
+    leaf = op.rsplit("/", 1)[-1]
+    if any(k in op for k in ("Dropout", "_bernoulli", "_uniform", "threefry", "random_bits", "rng_bit")):
+        kind = "dropout RNG"
+    elif leaf == "dot_general" or instr.startswith("dot"):
+        kind = "matmul"
+    elif re.search(r"/norm\d?/", op):
+        kind = "layer norm"
+    elif instr.startswith(("copy", "transpose")) or leaf in ("transpose", "copy"):
+        kind = "layout copy/transpose"
+    elif instr.startswith(("concatenate", "wrapped_concatenate")) or leaf in ("concatenate", "broadcast_in_dim"):
+        kind = "concatenate/broadcast"
+    elif "multiheadattention" in op:
+        kind = "attention softmax/mask"
+    elif module.endswith("subgraph") and leaf in ("reduce_max", "select_n", "max", "eq", "reduce_or"):
+        kind = "subgraph masked max"
+    else:
+        kind = "other elementwise/reduce"
+    return module, direction, kind
+
+
+def trace_breakdown(call: Callable[[], Any], compiled: Any, runs: int = 2, top: int = 15) -> dict[str, Any]:
+    """Per-op CPU time of `runs` calls of `call` (a jax.profiler trace of the XLA thunks),
+    grouped by model module x pass and by kind of work via each op's HLO metadata.
+    Times are summed over threads (CPU seconds per call), so they can exceed wall time."""
+    import collections
+    import glob
+    import tempfile
+
     import jax
-    import jax.numpy as jnp
 
-    from adapt_jax.model.adapt import ModelOutput
+    names = _hlo_op_names(compiled.as_text())
+    call()
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        with jax.profiler.trace(d):
+            for _ in range(runs):
+                call()
+        wall = (time.perf_counter() - t0) / runs
+        files = sorted(glob.glob(f"{d}/**/*.xplane.pb", recursive=True))
+        if not files:
+            return dict(error="the profiler wrote no trace")
+        pd = jax.profiler.ProfileData.from_file(files[-1])
+    per_op: collections.Counter = collections.Counter()
+    for plane in pd.planes:
+        for line in plane.lines:
+            if line.name == "python":
+                continue
+            evs = sorted((e for e in line.events if "::" not in e.name), key=lambda e: e.start_ns)
+            end = -1
+            for e in evs:  # top-level events only: nested ones are inside their parent's time
+                if e.start_ns >= end:
+                    per_op[e.name] += e.duration_ns / runs
+                    end = e.start_ns + e.duration_ns
+    by_module: dict[str, dict[str, float]] = collections.defaultdict(lambda: collections.defaultdict(float))
+    by_kind: collections.Counter = collections.Counter()
+    by_module_kind: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for name, ns in per_op.items():
+        module, direction, kind = classify_op(names.get(name, ""), name)
+        by_module[module][direction] += ns / 1e9
+        by_kind[kind] += ns / 1e9
+        by_module_kind[module.split("/")[0]][kind] += ns / 1e9
+    total = sum(per_op.values()) / 1e9
+    return dict(
+        wall_per_call_s=wall, op_cpu_s_per_call=total,
+        by_module={m: dict(d, total=sum(d.values()), share=sum(d.values()) / total) for m, d in
+                   sorted(by_module.items(), key=lambda kv: -sum(kv[1].values()))},
+        by_kind={k: dict(cpu_s=v, share=v / total) for k, v in by_kind.most_common()},
+        by_module_kind={m: dict(c.most_common()) for m, c in by_module_kind.items()},
+        top_ops=[dict(op=n, cpu_s=ns / 1e9, jax_op=names.get(n, "")) for n, ns in per_op.most_common(top)],
+    )
 
-    model, params, multi = system.model, system.params, system.multi_agent
+
+def profile_jax(system: JaxSystem, batch: Batch, repeats: int) -> dict[str, Any]:
+    """Where the JAX train-step time goes at this batch: a profiler trace of the step broken
+    down by module, pass and kind of work; the step with other dropout PRNGs (and none);
+    measured alternatives of the polyline subgraph that compute the same features."""
+    import jax
+
     batch = jax.device_put(batch)
-    fwd = jax.jit(lambda p, b: model.apply({"params": p}, b, deterministic=True))
-    out = fwd(params, batch)
-    agents = jax.jit(lambda p, b: model.apply({"params": p}, b.agent_vectors, b.agent_vector_mask,
-                                              method=lambda m, v, k: m.agent_subgraph(v, k)))(params, batch)
-    lanes = jax.jit(lambda p, b: model.apply({"params": p}, b.lane_vectors, b.lane_vector_mask,
-                                             method=lambda m, v, k: m.lane_subgraph(v, k)))(params, batch)
-    mixed = jax.jit(lambda p, a, l, b: model.apply(
-        {"params": p}, a, l, b.agent_mask, b.lane_mask,
-        method=lambda m, a, l, am, lm: m.interaction_module(a, l, am, lm, True)))(params, agents, lanes, batch)[0]
-
-    def sub(name):
-        return lambda p, v, k: model.apply({"params": p}, v, k, method=lambda m, v, k: getattr(m, name)(v, k))
-
-    def interaction(p, a, l, b):
-        return model.apply({"params": p}, a, l, b.agent_mask, b.lane_mask,
-                           method=lambda m, a, l, am, lm: m.interaction_module(a, l, am, lm, False),
-                           rngs={"dropout": jax.random.PRNGKey(1)})
-
-    def decoder_loss(p, a, b):
-        o = model.apply({"params": p}, a, b.meta, method=lambda m, a, mt: m.trajectory_decoder(a, mt))
-        return system._loss(ModelOutput(*o), b, multi)[0]
-
-    def scalar(f):  # a scalar of everything f returns, for the backward pass
-        return lambda *a: sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(f(*a)))
-
-    parts = {
-        "agent_subgraph": (sub("agent_subgraph"), (params, batch.agent_vectors, batch.agent_vector_mask), (0,)),
-        "lane_subgraph": (sub("lane_subgraph"), (params, batch.lane_vectors, batch.lane_vector_mask), (0,)),
-        "interaction": (interaction, (params, agents, lanes, batch), (0, 1, 2)),
-        "decoder_and_loss": (decoder_loss, (params, mixed, batch), (0, 1)),
-    }
     res: dict[str, Any] = {}
-    for name, (f, args, argnums) in parts.items():
-        _log(f"profile {name}")
-        r = {}
-        for mode, g in (("forward", f), ("forward_backward", jax.grad(scalar(f), argnums=argnums))):
-            compiled = jax.jit(g).lower(*args).compile()
-            t = measure(lambda: jax.block_until_ready(compiled(*args)), repeats, warmup=1)
-            r[mode] = dict(median_s=t["median_s"], flops=_flops(compiled))
-        res[name] = r
-    total = sum(r["forward_backward"]["median_s"] for r in res.values())
-    for r in res.values():
-        r["share_of_forward_backward"] = r["forward_backward"]["median_s"] / total
-    res["sum_forward_backward_s"] = total
-
-    # Measured alternatives of the subgraph (same function, different arrangement).
+    _log("profile: train step trace")
+    one, info = system.stepper([batch])
+    base = measure(one, repeats, warmup=1)
+    res["train_step"] = dict(base, **info)
+    res["trace"] = trace_breakdown(one, one.compiled)  # type: ignore[attr-defined]
+    res["dropout_variants"] = {}
+    for label, impl in (("no dropout (upper bound of any PRNG change)", None),
+                        ("unsafe_rbg key", "unsafe_rbg")):
+        _log(f"profile: train step, {label}")
+        one_v, info_v = system.stepper([batch], system.make_step(impl))
+        t = measure(one_v, repeats, warmup=1)
+        res["dropout_variants"][label] = dict(median_s=t["median_s"], times_s=t["times_s"],
+                                              speedup_vs_default=base["median_s"] / t["median_s"])
+    _log("profile: subgraph variants")
+    agents, lanes = jax.jit(lambda p, b: system.model.apply(
+        {"params": p}, b, method=lambda m, b: (m.agent_subgraph(b.agent_vectors, b.agent_vector_mask),
+                                               m.lane_subgraph(b.lane_vectors, b.lane_vector_mask))))(
+        system.params, batch)
     res["subgraph_variants"] = {
-        "agents": _subgraph_variants(params["agent_subgraph"], batch.agent_vectors,
+        "agents": _subgraph_variants(system.params["agent_subgraph"], batch.agent_vectors,
                                      batch.agent_vector_mask, agents, repeats),
-        "lanes": _subgraph_variants(params["lane_subgraph"], batch.lane_vectors,
+        "lanes": _subgraph_variants(system.params["lane_subgraph"], batch.lane_vectors,
                                     batch.lane_vector_mask, lanes, repeats),
     }
-    del out
     return res
 
 
@@ -920,48 +994,55 @@ def _fmt(x: Any, unit: str = "") -> str:
 
 
 def table(report: dict[str, Any]) -> str:
-    """The human-readable summary printed at the end of a run (times are medians)."""
+    """The human-readable summary printed at the end of a run (times are medians; the ratio
+    columns are speed-ups, >1 when the first-named system is faster)."""
     names = [n for n in SYSTEMS if n in report["systems"]]
-    head = ["measurement", *names, *[f"{a}/{b}" for a, b in (("jax", "torch"), ("jax", "official"),
-                                                           ("torch", "official")) if a in names and b in names]]
+    pairs = [(a, b) for a, b in (("jax", "torch"), ("jax", "official"), ("torch", "official"))
+             if a in names and b in names]
+    head = ["measurement", *names, *[f"{a} vs {b}" for a, b in pairs]]
     rows: list[list[str]] = []
 
-    def add(label, entry, key, unit=""):
+    def add(label, entry, key, unit="", ratios=False):
         if not entry:
             return
         vals = [_fmt(entry.get(n, {}).get(key), unit) for n in names]
-        speed = [f"{entry['ratios'][k]:.2f}x" if k in entry.get("ratios", {}) else "-"
-                 for k in (f"{a}_speedup_vs_{b}" for a, b in (("jax", "torch"), ("jax", "official"),
-                                                            ("torch", "official")) if a in names and b in names)]
+        rat = entry.get("ratios", {}) if ratios else {}
+        speed = [f"{rat[k]:.2f}x" if k in rat else "" for k in (f"{a}_speedup_vs_{b}" for a, b in pairs)]
         rows.append([label, *vals, *speed])
 
     for e in report.get("train", []):
-        add(f"train step b{e['batch_size']} (ms)", e, "median_s", "ms")
-        add(f"train steps/s b{e['batch_size']}", e, "steps_per_s")
-        add(f"train effective GFLOP/s b{e['batch_size']}", e, "gflops_effective")
-        add(f"train peak RSS growth b{e['batch_size']} (MB)", e, "rss_growth_mb")
+        b = e["batch_size"]
+        add(f"train step b{b} (ms)", e, "median_s", "ms", ratios=True)
+        add(f"train steps/s b{b}", e, "steps_per_s")
+        add(f"train effective GFLOP/s b{b}", e, "gflops_effective")
+        add(f"train fraction of matmul rate b{b}", e, "matmul_fraction")
+        add(f"train peak RSS growth b{b} (MB)", e, "rss_growth_mb")
+        if "jax" in e:
+            rows.append([f"  JAX compile b{b} (s)", _fmt(e["jax"]["trace_lower_s"] + e["jax"]["compile_s"]),
+                         *[""] * (len(head) - 2)])
     pr = report.get("predict", {})
     if "latency" in pr:
-        add(f"predict latency b1 (ms)", pr["latency"], "median_s", "ms")
+        add("predict latency b1 (ms)", pr["latency"], "median_s", "ms", ratios=True)
     if "throughput" in pr:
-        add(f"predict b{pr['throughput']['batch_size']} (ms)", pr["throughput"], "median_s", "ms")
-        add(f"predict scenes/s b{pr['throughput']['batch_size']}", pr["throughput"], "scenes_per_s")
+        b = pr["throughput"]["batch_size"]
+        add(f"predict b{b} (ms)", pr["throughput"], "median_s", "ms", ratios=True)
+        add(f"predict scenes/s b{b}", pr["throughput"], "scenes_per_s")
     it = report.get("interaction", {})
     if "train" in it:
-        add(f"INTERACTION train step b{it['train']['batch_size']} (ms)", it["train"], "median_s", "ms")
-        add(f"INTERACTION predict b{it['predict']['batch_size']} (ms)", it["predict"], "median_s", "ms")
+        add(f"INTERACTION train step b{it['train']['batch_size']} (ms)", it["train"], "median_s", "ms", True)
+        add(f"INTERACTION predict b{it['predict']['batch_size']} (ms)", it["predict"], "median_s", "ms", True)
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
     out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)]
     sc = report.get("scaling")
     if sc:
-        out.append("")
-        out.append("scaling (ms; one scene, %d lanes): agents | " % sc["lanes"] +
-                   " | ".join(f"{n} pass / {n} loop" for n in names))
+        out += ["", f"scaling, one scene with {sc['lanes']} lanes, ms: one scene-centric pass / "
+                    "agent-centric loop (one run per agent)",
+                "| agents | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
         for i, a in enumerate(sc["agents"]):
             cells = [f"{1e3 * sc[n]['scene_centric_s'][i]:.1f} / {1e3 * sc[n]['agent_centric_loop_s'][i]:.0f}"
                      for n in names]
-            out.append(f"  {a:>4} | " + " | ".join(cells))
+            out.append(f"| {a} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
 
@@ -1024,7 +1105,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plot", type=Path, default=None, help="scaling plot (default: beside --out)")
     ap.add_argument("--only", default=None,
                     help=f"comma-separated sections of {SECTIONS} (default: all but profile)")
-    ap.add_argument("--profile", action="store_true", help="add the per-module JAX profile")
+    ap.add_argument("--profile", action="store_true",
+                    help="add the JAX profile (trace breakdown, dropout and subgraph variants)")
+    ap.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads (default 2)")
     ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
                     help="adaptive = multi-agent (default), static = single-agent")
     ap.add_argument("--seed", type=int, default=0)
@@ -1034,33 +1117,47 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+def _sections(args: argparse.Namespace) -> tuple[str, ...]:
     if args.only:
         sections = tuple(s.strip() for s in args.only.split(",") if s.strip())
         bad = [s for s in sections if s not in SECTIONS]
         if bad:
             raise SystemExit(f"--only: unknown section(s) {bad}; choose from {SECTIONS}")
     else:
-        sections = tuple(s for s in SECTIONS if s != "profile" or args.profile)
+        sections = tuple(s for s in SECTIONS if s != "profile")
     if args.profile and "profile" not in sections:
         sections += ("profile",)
+    return sections
+
+
+def _max_pad(*pads: dict[str, int]) -> dict[str, int]:
+    return {k: max(p[k] for p in pads) for k in ("A", "Va", "L", "Vl")}
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    sections = _sections(args)
     plan = Plan.make(args.quick, args.repeats)
     multi = args.head == "adaptive"
     t_start = time.perf_counter()
     load_before = os.getloadavg()
+    use_torch = not args.skip_torch
+    if args.official_repo is not None and not use_torch:
+        raise SystemExit("--official-repo needs torch (drop --skip-torch)")
+    torch_preloaded = "torch" in sys.modules
+    if use_torch and not torch_preloaded:
+        # Passive OpenMP waiting: with spinning (the default) 2 torch threads on 2 cores
+        # shared with other jobs run several times slower than 1 (measured: NOTES.md).
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     import jax
 
-    use_torch = not args.skip_torch
     if use_torch:
         try:
             import torch
         except ImportError:
             raise SystemExit("torch is not installed: pass --skip-torch") from None
-        torch.set_num_threads(2)
-    if args.official_repo is not None and not use_torch:
-        raise SystemExit("--official-repo needs torch (drop --skip-torch)")
+        torch.set_num_threads(args.torch_threads)
 
     _log(f"sections {sections}, quick={args.quick}")
     variables, sd = initial_weights(multi, args.seed, use_torch)
@@ -1071,17 +1168,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         systems["official"] = OfficialSystem(args.official_repo, sd, multi, args.lr)
 
     rng = np.random.default_rng(args.seed)
-    nb = plan.distinct_batches
-    train_sets = {b: [argoverse_like_scenes(rng, b, plan.agents, plan.lanes) for _ in range(nb)]
-                  for b in plan.train_batches}
-    # One padded shape per batch size: the workload's maximum sizes (one compile each).
+    train_sets = {b: [argoverse_like_scenes(rng, b, plan.agents, plan.lanes)
+                      for _ in range(plan.distinct_batches)] for b in plan.train_batches}
+    # One padded shape for every synthetic batch: the workload's maximum sizes, so that each
+    # batch size compiles once.
     pad = dict(A=plan.agents[1], Va=19, L=plan.lanes[1], Vl=9)
+    inter_cases = _interaction_cases(plan, args.data_dir) if "interaction" in sections else None
+    if plan.common_pad and isinstance(inter_cases, list):
+        pad = _max_pad(pad, pad_budget([scene_dict_from_vectorized(vs) for vs in inter_cases]))
     all_scenes = [s for sets in train_sets.values() for group in sets for s in group]
+    predict_scenes = train_sets[plan.train_batches[0]][0][:plan.predict_batch]
 
     report: dict[str, Any] = dict(
         meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
                   versions=_versions(), platform=platform.platform(), cpu_count=os.cpu_count(),
-                  jax_devices=[str(d) for d in jax.devices()], torch_threads=2 if use_torch else None,
+                  jax_devices=[str(d) for d in jax.devices()],
+                  torch_threads=args.torch_threads if use_torch else None,
+                  omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),
                   sections=list(sections),
                   note="wall-clock medians on a machine shared with other jobs: concurrent load "
@@ -1090,7 +1193,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         workload=workload_stats(all_scenes, pad),
     )
     runner = Runner(plan, systems, args.seed, float("nan"))
-    report["consistency"] = consistency(systems, train_sets[plan.train_batches[-1]][0][:4])
+    # On the throughput batch, whose forward the predict section compiles anyway.
+    report["consistency"] = consistency(systems, predict_scenes, pad)
     _log(f"consistency {report['consistency']}")
     report["matmul"] = matmul_rate()
     runner.matmul_gflops = report["matmul"]["gflops"]
@@ -1105,20 +1209,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         report["predict"] = dict(
             latency=runner.predict([lat_scene], None, plan.latency_repeats, 3,
                                    f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes"),
-            throughput=runner.predict(train_sets[plan.train_batches[0]][0][:plan.predict_batch], pad,
-                                      plan.predict_repeats, 1, f"b{plan.predict_batch}"))
+            throughput=runner.predict(predict_scenes, pad, plan.predict_repeats, 1, f"b{plan.predict_batch}"))
     if "scaling" in sections:
         report["scaling"] = runner.scaling()
         plot_path = args.plot or args.out.with_name("scaling.png")
         plot_scaling(report["scaling"], plot_path)
         report["scaling"]["plot"] = str(plot_path)
     if "interaction" in sections:
-        report["interaction"] = _interaction(runner, plan, args.data_dir)
+        report["interaction"] = _interaction(runner, plan, inter_cases, pad if plan.common_pad else None)
     if "profile" in sections:
-        b0 = plan.train_batches[0]
-        report["profile"] = profile_jax(systems["jax"], make_batch(train_sets[b0][0], pad),
-                                        max(2, plan.train_repeats))
-        report["profile"]["batch_size"] = b0
+        pb = plan.profile_batch
+        scenes = argoverse_like_scenes(np.random.default_rng(args.seed + 2), pb, plan.agents, plan.lanes)
+        report["profile"] = profile_jax(systems["jax"], make_batch(scenes, pad), max(2, plan.train_repeats))
+        report["profile"]["batch_size"] = pb
 
     report["memory"] = dict(process_maxrss_mb=_maxrss_mb())
     report["meta"]["loadavg_before"] = list(load_before)
@@ -1137,24 +1240,38 @@ def _data_dir(given: Optional[Path]) -> Path:
     return Path(os.environ.get("ADAPT_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
 
 
-def _interaction(runner: Runner, plan: Plan, data_dir: Optional[Path]) -> dict[str, Any]:
+def _interaction_cases(plan: Plan, data_dir: Optional[Path]) -> list[Any] | str:
+    """The INTERACTION cases of the run, or why there are none."""
     root = _data_dir(data_dir) / "interaction"
     if not (root / "recorded_trackfiles").is_dir():
-        return dict(skipped=f"no INTERACTION recordings under {root}")
-    from adapt_jax import data
-
+        return f"no INTERACTION recordings under {root}"
     cases = interaction_cases(root, plan.interaction_cases)
     if len(cases) < plan.interaction_batch:
-        return dict(skipped=f"only {len(cases)} usable INTERACTION cases under {root}")
-    cases = cases[:plan.interaction_batch]
+        return f"only {len(cases)} usable INTERACTION cases under {root}"
+    return cases[:plan.interaction_batch]
+
+
+def _interaction(runner: Runner, plan: Plan, cases: list[Any] | str,
+                 pad: Optional[dict[str, int]]) -> dict[str, Any]:
+    """Train and predict on real INTERACTION cases, batched by the project's collate (to the
+    batch maximum, or to `pad`)."""
+    if isinstance(cases, str):
+        return dict(skipped=cases)
+    from adapt_jax import data
+
     scenes = [scene_dict_from_vectorized(vs) for vs in cases]
-    batch = data.collate(cases)  # the project's collate (padded to the batch maximum)
-    pad = dict(A=batch.shape["A"], Va=batch.shape["Va"], L=batch.shape["L"], Vl=batch.shape["Vl"])
+    if pad is None:
+        batch = data.collate(cases)
+    else:
+        spec = data.BucketSpec(agents=(pad["A"],), lanes=(pad["L"],), agent_vectors=(pad["Va"],),
+                               lane_vectors=(pad["Vl"],))
+        batch = data.collate(cases, spec)
+    pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
     same = all(np.array_equal(np.asarray(a), np.asarray(b))
                for a, b in zip(batch.values(), make_batch(scenes, pad).values()))
     if not same:  # the two collates must agree, or the systems would not see the same input
         raise AssertionError("adapt_jax.data.collate and the official-format collate disagree")
-    out = dict(source=str(root), workload=workload_stats(scenes, pad))
+    out = dict(source=str(_data_dir(None) / "interaction"), workload=workload_stats(scenes, pad))
     out["train"] = runner.train([scenes], pad, batches=[batch])
     out["predict"] = runner.predict(scenes, pad, plan.predict_repeats, 1, f"INTERACTION b{len(scenes)}",
                                     batch=batch)

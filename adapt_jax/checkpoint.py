@@ -39,7 +39,7 @@ def _manager(directory: Path, max_to_keep: Optional[int], create: bool = True) -
     """`create=False`: open for reading only (no folder created, no clean-up)."""
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False,
-        cleanup_tmp_directories=create)
+        cleanup_tmp_directories=create, read_only=not create)
     handlers = {name: ocp.JsonCheckpointHandler() if name == "meta" else ocp.StandardCheckpointHandler()
                 for name in ITEMS}
     return ocp.CheckpointManager(directory.absolute(), options=options, item_handlers=handlers)
@@ -214,8 +214,9 @@ def save_params_checkpoint(workdir: PathLike, variables: dict, cfg: Config, step
 
     path = workdir / "checkpoints" / str(int(step))
     expected = _expected_variables(ADAPT(cfg.model))
-    for coll in variables:
-        _check_params(path, variables[coll], expected.get(coll, {}), coll)
+    for coll in ("params", "official"):
+        if coll in variables:
+            _check_params(path, variables[coll], expected.get(coll, {}), coll)
     workdir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, workdir / "config.json")
     mngr = _manager(workdir / "checkpoints", None)

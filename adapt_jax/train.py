@@ -151,7 +151,7 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 def init_params(model: ADAPT, key: jax.Array) -> dict:
     """Trainable parameters of `model` (the "official" collection is left out)."""
     sample = empty_batch(1, 1, 1, 1, 1, model.config.num_future)
-    return model.init({"params": key}, sample)["params"]
+    return jax.jit(lambda k: model.init({"params": k}, sample)["params"])(key)
 
 
 def init_state(model: ADAPT, tx: optax.GradientTransformation, seed: int, mesh: Optional[Mesh] = None) -> TrainState:

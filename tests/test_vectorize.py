@@ -297,8 +297,10 @@ def test_drop_static_agents_rules():
     out = drop_static_agents(vs, np.random.default_rng(0), p=1.0)
     assert out.agent_index.tolist() == [0, 2, 4]  # focal kept though static
     m = out.agent_vector_mask
-    np.testing.assert_array_equal(out.agent_vectors[..., 8][m], np.broadcast_to(np.arange(3)[:, None], m.shape)[m])
-    assert out.lane_vectors[0, 0, -7] == 3  # lanes renumbered after the agents
+    # as in the official dataset, polyline indices keep their values (no renumbering)
+    np.testing.assert_array_equal(out.agent_vectors[..., 8][m],
+                                  np.broadcast_to(np.array([0, 2, 4])[:, None], m.shape)[m])
+    assert out.lane_vectors[0, 0, -7] == 5
     assert out.meta.shape == (3, 5) and out.targets.shape[0] == 3 and out.agent_ids.tolist() == ["s0", "s2", "s4"]
     assert drop_static_agents(vs, np.random.default_rng(0), p=0.0) is vs
     # p < 1: exactly the static non-focal agents whose uniform draw is below p

@@ -13,12 +13,10 @@ import numpy as np
 
 from adapt_jax.data.scene import Scene
 from adapt_jax.data.vectorize import (
-    A_POLYLINE,
     A_PRE_X,
     A_PRE_Y,
     A_X,
     A_Y,
-    L_POLYLINE,
     L_PRE_X,
     L_PRE_Y,
     L_PREPRE_X,
@@ -65,9 +63,9 @@ def drop_static_agents(
     vs: VectorizedScene, rng: np.random.Generator, p: float = 0.1, min_disp: float = 1.0
 ) -> VectorizedScene:
     """Drops each agent that moved less than `min_disp` over the observed window with
-    probability `p`, never the focal agent (index 0 when `vs.has_focal`). The polyline
-    indices (agent column 8, lane column -7) are renumbered to the new order so the
-    result matches the documented layout. One uniform draw per agent."""
+    probability `p`, never the focal agent (index 0 when `vs.has_focal`). As in the official
+    dataset, the remaining vectors keep their polyline indices (agent column 8, lane column
+    -7); nothing is renumbered. One uniform draw per agent."""
     draw = rng.random(vs.num_agents)  # (A',)
     drop = (observed_displacement(vs) < min_disp) & (draw < p)
     if vs.has_focal:
@@ -77,19 +75,10 @@ def drop_static_agents(
     keep = ~drop
     if not keep.any():  # no focal and everyone drawn: keep the first agent
         keep[0] = True
-    A_new = int(keep.sum())
-    agent = vs.agent_vectors[keep].copy()
-    mask = vs.agent_vector_mask[keep]
-    agent[..., A_POLYLINE] = np.where(mask, np.arange(A_new, dtype=np.float32)[:, None], 0.0)
-    lane = vs.lane_vectors.copy()
-    lane[..., L_POLYLINE] = np.where(
-        vs.lane_vector_mask, (A_new + np.arange(vs.num_lanes, dtype=np.float32))[:, None], 0.0
-    )
     return dataclasses.replace(
         vs,
-        agent_vectors=agent,
-        agent_vector_mask=mask,
-        lane_vectors=lane,
+        agent_vectors=vs.agent_vectors[keep],
+        agent_vector_mask=vs.agent_vector_mask[keep],
         meta=vs.meta[keep],
         targets=vs.targets[keep],
         target_valid=vs.target_valid[keep],

@@ -141,6 +141,7 @@ def vectorize(
     focal: Optional[int] = None,
     max_lane_distance: float = 50.0,
     lane_metric: str = "l1",
+    min_vectors: int = 2,
 ) -> VectorizedScene:
     """Builds the official vectors of `scene`.
 
@@ -153,6 +154,10 @@ def vectorize(
     agent position (any agent, kept or not), in the world frame, Manhattan distance
     (`lane_metric="l1"`) or the axis-aligned square ("linf").
     Scored agents are `scene.scored` plus the focal agent.
+    `min_vectors`: agents with fewer vectors are left out. The official preprocessing numbers
+    the polylines (column 8, lane column -7) over all agents with at least one vector, and
+    its dataset then drops agents with a single vector without renumbering; the default 2
+    reproduces that, 1 keeps single-vector agents.
     """
     src = scene.source or scene.scenario_id
     if frame not in ("agent", "scene"):
@@ -173,7 +178,16 @@ def vectorize(
         )
     if not (n_obs >= 2).any():
         raise DataError(src, f"scene {scene.scenario_id}: no agent has 2 or more observed points")
-    order = _agent_order(n_obs, focal, scene.av)  # (A',)
+    if focal is not None and n_obs[focal] < min_vectors + 1:
+        raise DataError(src, f"scene {scene.scenario_id}: focal agent {scene.agent_ids[focal]} has "
+                             f"{n_obs[focal] - 1} vector(s), needs {min_vectors}")
+    order = _agent_order(n_obs, focal, scene.av)  # agents with >= 1 vector, polyline order
+    num_polylines = len(order)
+    polyline = np.arange(num_polylines)
+    enough = n_obs[order] >= min_vectors + 1
+    if not enough.any():
+        raise DataError(src, f"scene {scene.scenario_id}: no agent has {min_vectors} or more vectors")
+    order, polyline = order[enough], polyline[enough]  # (A',)
     A_, Va = len(order), T_obs - 1
 
     world = np.where(scene.valid[..., None], scene.positions, 0.0).astype(np.float64)  # (A, T, 2)
@@ -205,7 +219,7 @@ def vectorize(
     vec[..., A_IS_AV] = av[:, None]
     vec[..., A_IS_FOCAL] = is_focal[:, None]
     vec[..., A_IS_OTHER] = (~av & ~is_focal)[:, None]
-    vec[..., A_POLYLINE] = np.arange(A_)[:, None]
+    vec[..., A_POLYLINE] = polyline[:, None]
     vec[..., A_POINT] = np.arange(1, T_obs)[None, :]
     vec[~vmask] = 0.0
 
@@ -221,7 +235,7 @@ def vectorize(
     centerlines = [np.asarray(l.centerline, dtype=np.float64) for l in scene.lanes]
     near = lanes_near(centerlines, world[:, :T_obs][obs_valid], max_lane_distance, lane_metric)
     lane_index = np.flatnonzero(near).astype(np.int64)
-    lane_vec, lane_mask = _lane_vectors(scene, lane_index, origin, rotation, first_polyline=A_)
+    lane_vec, lane_mask = _lane_vectors(scene, lane_index, origin, rotation, first_polyline=num_polylines)
 
     scored = np.asarray(scene.scored, dtype=bool)[order] | is_focal
     return VectorizedScene(

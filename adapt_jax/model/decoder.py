@@ -38,12 +38,12 @@ class TrajectoryDecoder(nn.Module):
         else:
             raise ValueError(f"head must be 'static' or 'adaptive', got {self.head!r}")
         endpoints = raw.reshape(*raw.shape[:-1], K, 2)  # (..., A, K, 2)
-        fk = jnp.broadcast_to(f[..., None, :], (*f.shape[:-1], K, f.shape[-1]))  # (..., A, K, 133)
+        fk = f[..., None, :]  # (..., A, 1, 133): shared by the K modes (a broadcast part)
         refined = endpoints
         if self.refinement:
             refiner = MLP(2, residual=True, name="endpoint_refiner")
-            refined = endpoints + refiner(jnp.concatenate([fk, sg(endpoints)], axis=-1))
-        g = jnp.concatenate([fk, sg(refined)], axis=-1)  # (..., A, K, 135)
+            refined = endpoints + refiner((fk, sg(endpoints)))
+        g = (fk, sg(refined))  # = concat([f, e'_k]) per mode, (..., A, K, 135)
         body = MLP(2 * (T - 1), residual=True, name="get_trajectory")(g)
         body = body.reshape(*body.shape[:-1], T - 1, 2)
         logits = MLP(1, residual=True, name="get_prob")(g)[..., 0]

@@ -4,6 +4,10 @@ Each of the 3 layers maps every vector to 64 features (MLP(128→64)), max-pools
 the polyline's real vectors (clamped below at 0), and appends the pooled feature to every
 vector (→128). The polyline feature is the max over real vectors of the last layer's output.
 A polyline without real vectors (a padded slot) gets the zero feature.
+
+The appended pooled feature is the same for every vector of a polyline, so it is passed to
+the next layer as a broadcast part (multiplied once per polyline, never copied per vector),
+and the final max of [h, pooled] over vectors is [max h, pooled].
 """
 from __future__ import annotations
 
@@ -28,10 +32,10 @@ class PolylineSubgraph(nn.Module):
 
     def __call__(self, vectors: jax.Array, mask: jax.Array) -> jax.Array:
         """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden)."""
-        h = vectors
+        parts = (vectors,)
         for layer in self.layers:
-            h = layer(h)  # (..., P, V, hidden/2)
+            h = layer(parts)  # (..., P, V, hidden/2)
             pooled = jnp.maximum(masked_max(h, mask), 0.0)  # (..., P, hidden/2)
-            h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], axis=-1)
-        has_vector = jnp.any(mask, axis=-1, keepdims=True)  # (..., P, 1)
-        return jnp.where(has_vector, masked_max(h, mask), 0.0)
+            parts = (h, pooled[..., None, :])  # = concat([h, broadcast(pooled)])
+        out = jnp.concatenate([masked_max(h, mask), pooled], axis=-1)
+        return jnp.where(jnp.any(mask, axis=-1, keepdims=True), out, 0.0)

@@ -1,0 +1,117 @@
+"""The benchmark's quick variant end to end: the JSON report is written with every section
+and key, every timing is a finite positive number, and the scaling plot is a PNG.
+No assertion on any time (the machine is shared). The official model is measured too when
+ADAPT_OFFICIAL_REPO names a checkout of the authors' code."""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapt_jax import benchmark as bm
+
+OFFICIAL = os.environ.get("ADAPT_OFFICIAL_REPO")
+TIMING_KEYS = ("median_s", "min_s", "max_s")
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def _check_timing(entry: dict, where: str) -> None:
+    for k in TIMING_KEYS:
+        assert _positive(entry[k]), f"{where}.{k} = {entry.get(k)!r}"
+    assert entry["times_s"] and all(map(_positive, entry["times_s"])), where
+    assert entry["min_s"] <= entry["median_s"] <= entry["max_s"], where
+    for k in ("rss_start_mb", "rss_peak_mb"):
+        assert _positive(entry[k]), f"{where}.{k}"
+    assert entry["rss_growth_mb"] >= 0, where
+
+
+def test_argoverse_like_scene_follows_the_distributions():
+    rng = np.random.default_rng(3)
+    scenes = bm.argoverse_like_scenes(rng, 20)
+    for s in scenes:
+        assert 8 <= len(s["agent_data"]) <= 40 and 80 <= len(s["lane_data"]) <= 200
+        n = [len(v) for v in s["agent_data"]]
+        assert n[0] == n[1] == 19 and all(2 <= k <= 19 for k in n[2:])
+        assert all(1 <= len(v) <= 9 for v in s["lane_data"])
+        assert 0 in s["consider"]
+        assert s["meta_info"].shape == (len(n), 5) and s["labels"].shape == (len(n), 30, 2)
+        # the official layout: agents use columns 0..9, lanes 110..111 and 118..127
+        cols_a = np.flatnonzero(np.any(np.concatenate(s["agent_data"]) != 0, 0))
+        cols_l = np.flatnonzero(np.any(np.concatenate(s["lane_data"]) != 0, 0))
+        assert set(cols_a) <= set(range(10)) and set(cols_l) <= {110, 111, *range(118, 128)}
+    b = bm.make_batch(scenes[:3], dict(A=40, Va=19, L=200, Vl=9))
+    assert b.shape == dict(B=3, A=40, Va=19, L=200, Vl=9, T=30)
+    assert np.asarray(b.agent_vector_mask).sum() == sum(len(v) for s in scenes[:3] for v in s["agent_data"])
+
+
+def test_classify_op_reads_module_pass_and_kind():
+    f = bm.classify_op
+    assert f("jit(step)/transpose(jvp(ADAPT))/lane_subgraph/layers_0/norm/mul", "x") == \
+        ("lane_subgraph", "backward", "layer norm")
+    assert f("jit(step)/jvp(ADAPT)/interaction_module/LL_2/multiheadattention/Dropout_0/"
+             "jit(_bernoulli)/jit(_uniform)/while", "while.3") == \
+        ("interaction_module/LL", "forward", "dropout RNG")
+    assert f("jit(step)/jvp(ADAPT)/agent_subgraph/layers_1/layer1/dot_general", "ynn_fusion.2") == \
+        ("agent_subgraph", "forward", "matmul")
+    assert f("jit(step)/add", "multiply_add_fusion.1") == ("optimizer (adam)", "update", "other elementwise/reduce")
+
+
+@pytest.mark.slow
+def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
+    pytest.importorskip("torch")
+    out, plot = tmp_path / "report.json", tmp_path / "scaling.png"
+    argv = ["--quick", "--out", str(out), "--plot", str(plot)]
+    if OFFICIAL:
+        argv += ["--official-repo", OFFICIAL]
+    assert bm.main(argv) == 0
+    r = json.loads(out.read_text())
+    systems = ["jax", "torch"] + (["official"] if OFFICIAL else [])
+    assert r["systems"] == systems
+    for key in ("meta", "workload", "consistency", "matmul", "train", "host", "predict", "scaling",
+                "interaction", "memory", "total_wall_s"):
+        assert key in r, key
+    # the same weights and inputs: every system's eval loss agrees
+    assert r["consistency"]["max_rel_loss_diff"] < 1e-5
+    assert _positive(r["matmul"]["gflops"])
+    assert _positive(r["memory"]["process_maxrss_mb"])
+
+    for e in r["train"]:
+        for name in systems:
+            _check_timing(e[name], f"train.b{e['batch_size']}.{name}")
+            assert _positive(e[name]["steps_per_s"]) and _positive(e[name]["gflops_effective"])
+            assert _positive(e[name]["matmul_fraction"])
+        for k in ("trace_lower_s", "compile_s", "flops", "xla_temp_mb"):
+            assert _positive(e["jax"][k]), k
+        assert set(e["ratios"]) >= {"jax_speedup_vs_torch"} and all(map(_positive, e["ratios"].values()))
+    for k in ("collate_s", "batch_mb", "jax_device_put_s", "batch_to_torch_s"):
+        assert _positive(r["host"][k]), k
+
+    for kind in ("latency", "throughput"):
+        e = r["predict"][kind]
+        for name in systems:
+            _check_timing(e[name], f"predict.{kind}.{name}")
+            assert _positive(e[name]["scenes_per_s"])
+        assert all(map(_positive, e["ratios"].values()))
+    assert r["predict"]["latency"]["batch_size"] == 1
+
+    sc = r["scaling"]
+    for name in systems:
+        for k in ("scene_centric_s", "agent_centric_loop_s", "loop_over_one_pass"):
+            assert len(sc[name][k]) == len(sc["agents"]) and all(map(_positive, sc[name][k])), (name, k)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    it = r["interaction"]
+    if "skipped" in it:
+        assert it["skipped"]
+    else:
+        for part in ("train", "predict"):
+            for name in systems:
+                _check_timing(it[part][name], f"interaction.{part}.{name}")
+    assert "|" in bm.table(r)
