@@ -33,9 +33,23 @@ ZERO_GRAD = "trajectory_decoder.get_prob.layer2.bias"
 SCENE_SETS = {
     "mixed": [(5, 40), (1, 3), (12, 7)],
     "one_agent": [(1, 6)],
-    "no_lanes": [(4, 0), (2, 5)],
-    "unequal": [(1, 1), (30, 120)],
+    "no_lanes": [(4, 0), (2, 5), (3, 0)],
+    "unequal": [(1, 1), (30, 120), (2, 2)],
 }
+# Multi-scene sets are padded to one budget (B=3, A=32, L=128): one compilation serves them
+# all, and the extra padding is itself part of what must not change the results.
+BUDGET = dict(A=32, L=128)
+
+_apply = jax.jit(official.apply, static_argnames="multi_agent")
+_value_and_grad = jax.jit(jax.value_and_grad(official.loss), static_argnames="multi_agent")
+
+
+def _batch(name: str, seed: int):
+    sizes = SCENE_SETS[name]
+    if len(sizes) == 1:
+        return random_batch(np.random.default_rng(seed), sizes)
+    pad = (BUDGET["A"] - max(a for a, _ in sizes), 0, BUDGET["L"] - max(max(l for _, l in sizes), 1), 0)
+    return random_batch(np.random.default_rng(seed), sizes, pad=pad)
 
 
 def _models(multi_agent: bool, seed: int):
@@ -54,20 +68,18 @@ def _models(multi_agent: bool, seed: int):
                          ids=list(SCENE_SETS))
 def test_forward_loss_and_gradients_match_torch(multi_agent, scenes, seed):
     tm, params = _models(multi_agent, seed)
-    batch = random_batch(np.random.default_rng(seed), SCENE_SETS[scenes])
+    batch = _batch(scenes, seed)
     tb = batch_to_torch(batch)
 
     traj_t, logits_t, _ = tm(tb)
-    traj_j, logits_j = jax.jit(official.apply, static_argnames="multi_agent")(
-        params, batch, multi_agent=multi_agent)
+    traj_j, logits_j = _apply(params, batch, multi_agent=multi_agent)
     mask = np.asarray(batch.agent_mask)
     assert np.abs(traj_t.detach().numpy() - np.asarray(traj_j))[mask].max() <= 1e-4
     assert np.abs(logits_t.detach().numpy() - np.asarray(logits_j))[mask].max() <= 1e-4
 
     loss_t = tm.loss(tb)
     loss_t.backward()
-    loss_j, grads = jax.jit(jax.value_and_grad(official.loss), static_argnames="multi_agent")(
-        params["params"], batch, multi_agent=multi_agent)
+    loss_j, grads = _value_and_grad(params["params"], batch, multi_agent=multi_agent)
     assert abs(float(loss_j) - loss_t.item()) <= 1e-5 * abs(loss_t.item())
 
     g_jax = state_dict_from_params(grads, multi_agent=multi_agent)
