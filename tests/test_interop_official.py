@@ -158,15 +158,17 @@ def test_garbage_ex_list_gives_one_clear_error(tmp_path):
 
 
 def test_apply_and_loss_are_jittable_and_loss_is_differentiable():
+    """(Both heads are jitted and differentiated against torch in test_parity_torch.py.)"""
     from adapt_jax.interop.convert import official_config
     from adapt_jax.model import ADAPT
 
     raw, _ = make_raw(np.random.default_rng(3))
     batch = official.collate([official.preprocess(raw)])
-    for multi in (False, True):
-        variables = ADAPT(official_config(multi)).init(jax.random.PRNGKey(0), batch)
-        traj, logits = jax.jit(official.apply, static_argnames="multi_agent")(variables, batch, multi_agent=multi)
-        assert traj.shape == (1, 4, 6, 30, 2) and logits.shape == (1, 4, 6)
-        g = jax.grad(official.loss)(variables["params"], batch, multi_agent=multi)
-        assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(g))
-        assert float(jax.jit(official.loss, static_argnames="multi_agent")(variables, batch, multi_agent=multi)) > 0
+    variables = ADAPT(official_config(True)).init(jax.random.PRNGKey(0), batch)
+    traj, logits = jax.jit(official.apply, static_argnames="multi_agent")(variables, batch, multi_agent=True)
+    assert traj.shape == (1, 4, 6, 30, 2) and logits.shape == (1, 4, 6)
+    loss, g = jax.jit(jax.value_and_grad(official.loss), static_argnames="multi_agent")(
+        variables["params"], batch, multi_agent=True)
+    assert float(loss) > 0
+    assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(g))
+    assert any(np.abs(x).max() > 0 for x in jax.tree_util.tree_leaves(g))
