@@ -1,5 +1,5 @@
 """Side-by-side speed benchmark: the JAX model, the project's torch reference and (with
-`--official_repo`) the authors' PyTorch code, on the same inputs and the same weights.
+`--official-repo`) the authors' PyTorch code, on the same inputs and the same weights.
 
     python scripts/benchmark.py --official-repo /tmp/official_adapt --out benchmark/report.json
     python scripts/benchmark.py --quick --out /tmp/report.json      # CI smoke run (< 60 s)
@@ -12,7 +12,11 @@ Measured in one process (so every ratio compares numbers taken under the same lo
   scaling   one scene with 1..128 agents and 150 lanes: one scene-centric pass (ADAPT) vs an
             agent-centric loop that re-runs the model once per agent on the same scene;
   interaction  the train/predict pair on real INTERACTION cases, when $ADAPT_DATA_DIR has them;
-  profile   (opt-in) per-module JAX timings and measured alternatives for the known waste.
+  profile   (opt-in, batch 16) a profiler trace of the JAX train step broken down by module,
+            pass and kind of work, and measured alternatives for the known waste (dropout
+            PRNG, LayerNorm VJP, narrow / split / packed polyline subgraphs).
+Timed repetitions of the systems are interleaved (a, b, c, a, b, c, ...) so that load
+changes during the run affect them alike.
 Also: FLOPs of a JAX train step (XLA cost analysis), the rate of a jitted 2048x2048 float32
 matmul in the same run (for the achieved fraction), peak RSS per phase (a sampling thread)
 and the process maxrss. Timings on a shared machine are perturbed by concurrent load; the
@@ -24,6 +28,7 @@ F = 128 vector width, K = 6 modes, T = 30 future steps.
 from __future__ import annotations
 
 import argparse
+import copy
 import ctypes
 import dataclasses
 import importlib
@@ -195,6 +200,11 @@ def workload_stats(scenes: Sequence[SceneDict], pad: dict[str, int]) -> dict[str
 
 
 # ------------------------------------------------------------------------------ helpers
+def _stats(times: Sequence[float]) -> dict[str, Any]:
+    return dict(median_s=statistics.median(times), min_s=min(times), max_s=max(times),
+                times_s=list(times))
+
+
 def measure(call: Callable[[], Any], repeats: int, warmup: int) -> dict[str, Any]:
     """Wall time of `call()` (which must wait for its result): `warmup` untimed calls, then
     `repeats` timed ones. -> median_s, min_s, max_s, times_s."""
@@ -205,8 +215,19 @@ def measure(call: Callable[[], Any], repeats: int, warmup: int) -> dict[str, Any
         t0 = time.perf_counter()
         call()
         times.append(time.perf_counter() - t0)
-    return dict(median_s=statistics.median(times), min_s=min(times), max_s=max(times),
-                times_s=times)
+    return _stats(times)
+
+
+def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int) -> dict[str, dict[str, Any]]:
+    """Like `measure` for several calls (already warm), timed in turn (a, b, c, a, b, c, ...)
+    so that a change of the machine's load during the run hits all of them alike."""
+    times: dict[str, list[float]] = {n: [] for n in calls}
+    for _ in range(max(1, repeats)):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    return {n: _stats(t) for n, t in times.items()}
 
 
 def _rss_bytes() -> int:
@@ -406,9 +427,8 @@ class JaxSystem:
         one.compiled = compiled  # type: ignore[attr-defined]
         return one, info
 
-    def train(self, batches: Sequence[Batch], repeats: int, warmup: int) -> dict[str, Any]:
-        one, info = self.stepper(batches)
-        return dict(measure(one, repeats, warmup), **info)
+    def train_call(self, batches: Sequence[Batch]) -> tuple[Callable[[], Any], dict[str, float]]:
+        return self.stepper(batches)
 
     def _forward_compiled(self, batch: Batch) -> tuple[Any, dict[str, float]]:
         key = tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch))
@@ -444,23 +464,21 @@ class TorchSystem:
     def put(self, batch: Batch) -> dict:
         return self.to_torch(batch)
 
-    def train(self, batches: Sequence[dict], repeats: int, warmup: int) -> dict[str, Any]:
-        self.model.load_state_dict(self.sd, strict=True)
-        self.model.train()
-        opt = self.torch.optim.Adam(self.model.parameters(), lr=self.lr)
+    def train_call(self, batches: Sequence[Any]) -> tuple[Callable[[], Any], dict]:
+        """One train step (cycling over `batches`) on a copy of the model, so that the
+        weights every measurement starts from stay those of the other systems."""
+        model = copy.deepcopy(self.model).train()
+        opt = self.torch.optim.Adam(model.parameters(), lr=self.lr)
         box = [0]
 
         def one():
             opt.zero_grad(set_to_none=True)
-            loss = self.model.loss(batches[box[0] % len(batches)])
+            loss = model.loss(batches[box[0] % len(batches)])
             loss.backward()
             opt.step()
             box[0] += 1
 
-        t = measure(one, repeats, warmup)
-        self.model.load_state_dict(self.sd, strict=True)
-        self.model.eval()
-        return t
+        return one, {}
 
     def predictor(self, batch: dict) -> tuple[Callable[[], Any], dict]:
         self.model.eval()
@@ -499,23 +517,21 @@ class OfficialSystem:
     def put(self, scenes: Sequence[SceneDict]) -> list[dict]:
         return [official_mapping(s) for s in scenes]
 
-    def train(self, batches: Sequence[list], repeats: int, warmup: int) -> dict[str, Any]:
-        self.model.load_state_dict(self.sd, strict=True)
-        self.model.train()
-        opt = self.torch.optim.Adam(self.model.parameters(), lr=self.lr)
+    def train_call(self, batches: Sequence[Any]) -> tuple[Callable[[], Any], dict]:
+        """One train step (cycling over `batches`) on a copy of the model, so that the
+        weights every measurement starts from stay those of the other systems."""
+        model = copy.deepcopy(self.model).train()
+        opt = self.torch.optim.Adam(model.parameters(), lr=self.lr)
         box = [0]
 
         def one():
             opt.zero_grad(set_to_none=True)
-            loss = self.model(batches[box[0] % len(batches)])
+            loss = model(batches[box[0] % len(batches)])
             loss.backward()
             opt.step()
             box[0] += 1
 
-        t = measure(one, repeats, warmup)
-        self.model.load_state_dict(self.sd, strict=True)
-        self.model.eval()
-        return t
+        return one, {}
 
     def _predict(self, mapping: list[dict]):
         agents, _ = self.model.encode_polylines([m["agent_data"] for m in mapping],
@@ -586,7 +602,7 @@ class Plan:
     train_warmup: int = 1
     predict_repeats: int = 3
     latency_repeats: int = 15
-    scaling_repeats: int = 5
+    scaling_repeats: int = 7
     interaction_cases: int = 64
     interaction_batch: int = 64
     profile_batch: int = 16
@@ -596,14 +612,15 @@ class Plan:
     @classmethod
     def make(cls, quick: bool, repeats: Optional[int]) -> "Plan":
         if quick:
-            # One train batch size, and every batch (synthetic and INTERACTION) padded to one
-            # shape, so that XLA compiles 1 train step and 3 forwards; quick runs time nothing
-            # that matters, so XLA's backend optimizations are also off (half the compile time).
-            p = cls(train_batches=(2,), predict_batch=2, latency_scene=(8, 30),
-                    scaling_agents=(1, 8), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
+            # Batch 1 everywhere and every batch (synthetic and INTERACTION, train and predict)
+            # padded to one shape, so that XLA compiles 1 train step and 1 forward; quick runs
+            # time nothing that matters, so XLA's backend optimizations are also off (half the
+            # compile time).
+            p = cls(train_batches=(1,), predict_batch=1, latency_scene=(8, 30),
+                    scaling_agents=(8,), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
                     distinct_batches=1, train_repeats=2, train_warmup=1, predict_repeats=2,
-                    latency_repeats=3, scaling_repeats=2, interaction_cases=2, interaction_batch=2,
-                    profile_batch=2, common_pad=True,
+                    latency_repeats=3, scaling_repeats=2, interaction_cases=6, interaction_batch=1,
+                    profile_batch=1, common_pad=True,
                     compiler_options={"xla_backend_optimization_level": 0})
         else:
             p = cls()
@@ -635,24 +652,42 @@ class Runner:
     def _inputs(self, name: str, scenes: Sequence[SceneDict], batch: Batch):
         return self.systems[name].put(scenes if name == "official" else batch)
 
+    def _warm(self, label: str, make: Callable[[str, Any], tuple[Callable[[], Any], dict]],
+              warmup: int) -> tuple[dict[str, Callable[[], Any]], dict[str, dict]]:
+        """Per system: build its call (JAX: compile) and run the warm-up calls, one system at a
+        time inside a PeakRSS window (the memory numbers), -> calls, infos."""
+        calls, infos = {}, {}
+        for name, system in self.systems.items():
+            _log(f"{label}: {name} build + warm-up")
+            with PeakRSS() as mem:
+                call, info = make(name, system)
+                for _ in range(max(1, warmup)):
+                    call()
+            calls[name], infos[name] = call, dict(info, **mem.result)
+        return calls, infos
+
     def train(self, scene_sets: Sequence[Sequence[SceneDict]], pad: dict[str, int],
               batches: Optional[Sequence[Batch]] = None) -> dict[str, Any]:
         """One entry: every system trained on the same batches (`batches`, or the scene sets
         padded to `pad`); the official model gets the scene sets in its own format."""
         batches = batches or [make_batch(s, pad) for s in scene_sets]
         entry: dict[str, Any] = dict(batch_size=len(scene_sets[0]), padded_shape=pad)
-        for name, system in self.systems.items():
-            inputs = [system.put(s if name == "official" else b) for s, b in zip(scene_sets, batches)]
-            _log(f"train {name} batch {entry['batch_size']}")
-            with PeakRSS() as mem:
-                r = system.train(inputs, self.plan.train_repeats, self.plan.train_warmup)
-            r.update(mem.result, steps_per_s=1.0 / r["median_s"])
-            entry[name] = r
-            del inputs
-        flops = entry["jax"]["flops"] if "jax" in entry else float("nan")
+
+        def make(name, system):
+            return system.train_call([system.put(s if name == "official" else b)
+                                      for s, b in zip(scene_sets, batches)])
+
+        label = f"train b{entry['batch_size']}"
+        calls, infos = self._warm(label, make, self.plan.train_warmup)
+        _log(f"{label}: timed steps, interleaved")
+        times = measure_interleaved(calls, self.plan.train_repeats)
+        flops = infos["jax"]["flops"] if "jax" in infos else float("nan")
         for name in self.systems:
-            gf = flops / entry[name]["median_s"] / 1e9
-            entry[name].update(gflops_effective=gf, matmul_fraction=gf / self.matmul_gflops)
+            r = dict(times[name], **infos[name])
+            gf = flops / r["median_s"] / 1e9
+            r.update(steps_per_s=1.0 / r["median_s"], gflops_effective=gf,
+                     matmul_fraction=gf / self.matmul_gflops)
+            entry[name] = r
         entry["ratios"] = _ratios(entry)
         return entry
 
@@ -660,39 +695,38 @@ class Runner:
                 warmup: int, label: str, batch: Optional[Batch] = None) -> dict[str, Any]:
         batch = make_batch(scenes, pad) if batch is None else batch
         entry: dict[str, Any] = dict(batch_size=len(scenes), padded_shape=batch.shape)
-        for name, system in self.systems.items():
-            _log(f"predict {name} {label}")
-            with PeakRSS() as mem:
-                call, info = system.predictor(self._inputs(name, scenes, batch))
-                r = measure(call, repeats, warmup)
-            r.update(info, **mem.result)
-            r["scenes_per_s"] = len(scenes) / r["median_s"]
-            entry[name] = r
+        calls, infos = self._warm(f"predict {label}", lambda n, s: s.predictor(self._inputs(n, scenes, batch)),
+                                  warmup)
+        times = measure_interleaved(calls, repeats)
+        for name in self.systems:
+            entry[name] = dict(times[name], **infos[name], scenes_per_s=len(scenes) / times[name]["median_s"])
         entry["ratios"] = _ratios(entry)
         return entry
 
-    def scaling(self) -> dict[str, Any]:
+    def scaling(self, pad: Optional[dict[str, int]] = None) -> dict[str, Any]:
         """Per agent count: the median of one scene-centric pass and one agent-centric loop
-        (the model re-run once per agent on the same scene, each run waited for)."""
+        (the model re-run once per agent on the same scene, each run waited for). Each scene
+        is padded to its own size (or to `pad`)."""
         p = self.plan
         rng = np.random.default_rng(self.seed + 7)
-        out: dict[str, Any] = dict(agents=list(p.scaling_agents), lanes=p.scaling_lanes)
-        scenes = [argoverse_like_scene(rng, n, p.scaling_lanes) for n in p.scaling_agents]
-        for name, system in self.systems.items():
-            res = dict(scene_centric_s=[], agent_centric_loop_s=[], loop_over_one_pass=[])
-            for n, scene in zip(p.scaling_agents, scenes):
-                _log(f"scaling {name} {n} agents")
-                batch = make_batch([scene])
-                call, _ = system.predictor(self._inputs(name, [scene], batch))
-                one = measure(call, p.scaling_repeats, warmup=2)["median_s"]
+        out: dict[str, Any] = dict(agents=list(p.scaling_agents), lanes=p.scaling_lanes, padded_to=pad)
+        for name in self.systems:
+            out[name] = dict(scene_centric_s=[], agent_centric_loop_s=[], loop_over_one_pass=[])
+        for n in p.scaling_agents:
+            scene = argoverse_like_scene(rng, n, p.scaling_lanes)
+            batch = make_batch([scene], pad)
+            calls, _ = self._warm(f"scaling {n} agents",
+                                  lambda name, s: s.predictor(self._inputs(name, [scene], batch)), 2)
+            one = measure_interleaved(calls, p.scaling_repeats)
+            for name, call in calls.items():
                 t0 = time.perf_counter()
                 for _ in range(n):  # agent i as the focal agent: the same scene, the same cost
                     call()
                 loop = time.perf_counter() - t0
-                res["scene_centric_s"].append(one)
+                res = out[name]
+                res["scene_centric_s"].append(one[name]["median_s"])
                 res["agent_centric_loop_s"].append(loop)
-                res["loop_over_one_pass"].append(loop / one)
-            out[name] = res
+                res["loop_over_one_pass"].append(loop / one[name]["median_s"])
         return out
 
 
@@ -742,17 +776,39 @@ def host_costs(system: Optional[Any], scenes: Sequence[SceneDict], pad: dict[str
 _MODULES = ("agent_subgraph", "lane_subgraph", "interaction_module", "trajectory_decoder")
 
 
-def _hlo_op_names(hlo_text: str) -> dict[str, str]:
-    """HLO instruction name -> the JAX op_name in its metadata (e.g.
-    "jit(step)/transpose(jvp(ADAPT))/lane_subgraph/layers_0/norm/mul")."""
+def _hlo_ops(hlo_text: str) -> dict[str, tuple[str, bool]]:
+    """HLO instruction name -> (the JAX op_name in its metadata, e.g.
+    "jit(step)/transpose(jvp(ADAPT))/lane_subgraph/layers_0/norm/mul"; whether it is a dot
+    or a fusion whose computation contains one)."""
     import re
 
-    pat = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name="([^"]*)"')
-    return {m.group(1): m.group(2) for m in map(pat.match, hlo_text.splitlines()) if m}
+    head = re.compile(r"^(?:ENTRY )?%([\w.\-]+) .*\{$")
+    inst = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = .*? ([\w\-]+)\(")  # name = type opcode(
+    has_dot: dict[str, bool] = {}
+    rows: list[tuple[str, str, Optional[str], str]] = []
+    comp = ""
+    for line in hlo_text.splitlines():
+        h = head.match(line)
+        if h:
+            comp = h.group(1)
+            continue
+        m = inst.match(line)
+        if not m:
+            continue
+        name, opcode = m.group(1), m.group(2)
+        op = re.search(r'op_name="([^"]*)"', line)
+        calls = re.search(r"calls=%([\w.\-]+)", line)
+        rows.append((name, opcode, calls.group(1) if calls else None, op.group(1) if op else ""))
+        if opcode in ("dot", "convolution"):
+            has_dot[comp] = True
+    return {name: (op, opcode in ("dot", "convolution") or bool(calls and has_dot.get(calls)))
+            for name, opcode, calls, op in rows}
 
 
-def classify_op(op_name: str, instr: str) -> tuple[str, str, str]:
-    """-> (module, pass, kind) of one XLA op, from its JAX op_name and HLO instruction name."""
+def classify_op(op_name: str, instr: str, is_dot: bool = False) -> tuple[str, str, str]:
+    """-> (module, pass, kind) of one XLA op from its JAX op_name, HLO instruction name and
+    whether it is (or fuses) a matmul. A fusion is one op: its kind is that of its matmul,
+    else of its root."""
     import re
 
     op = op_name
@@ -761,12 +817,13 @@ def classify_op(op_name: str, instr: str) -> tuple[str, str, str]:
         m = re.search(r"interaction_module/(LA|LL|AL|AA)_\d", op)
         module = f"interaction_module/{m.group(1)}" if m else module
     if module is None:
-        module = "loss" if "jvp(" in op else "optimizer (adam)" if op else "unattributed"
+        module = ("loss" if "jvp(" in op else "model (other)" if "ADAPT" in op
+                  else "optimizer/other (outside the model)" if op else "unattributed")
     direction = "backward" if "transpose(" in op else "forward" if ("jvp(" in op or "ADAPT" in op) else "update"
     leaf = op.rsplit("/", 1)[-1]
     if any(k in op for k in ("Dropout", "_bernoulli", "_uniform", "threefry", "random_bits", "rng_bit")):
         kind = "dropout RNG"
-    elif leaf == "dot_general" or instr.startswith("dot"):
+    elif is_dot or leaf == "dot_general" or instr.startswith("dot"):
         kind = "matmul"
     elif re.search(r"/norm\d?/", op):
         kind = "layer norm"
@@ -793,7 +850,7 @@ def trace_breakdown(call: Callable[[], Any], compiled: Any, runs: int = 2, top: 
 
     import jax
 
-    names = _hlo_op_names(compiled.as_text())
+    ops = _hlo_ops(compiled.as_text())
     call()
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
@@ -820,7 +877,8 @@ def trace_breakdown(call: Callable[[], Any], compiled: Any, runs: int = 2, top: 
     by_kind: collections.Counter = collections.Counter()
     by_module_kind: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for name, ns in per_op.items():
-        module, direction, kind = classify_op(names.get(name, ""), name)
+        op, is_dot = ops.get(name, ("", False))
+        module, direction, kind = classify_op(op, name, is_dot)
         by_module[module][direction] += ns / 1e9
         by_kind[kind] += ns / 1e9
         by_module_kind[module.split("/")[0]][kind] += ns / 1e9
@@ -831,7 +889,7 @@ def trace_breakdown(call: Callable[[], Any], compiled: Any, runs: int = 2, top: 
                    sorted(by_module.items(), key=lambda kv: -sum(kv[1].values()))},
         by_kind={k: dict(cpu_s=v, share=v / total) for k, v in by_kind.most_common()},
         by_module_kind={m: dict(c.most_common()) for m, c in by_module_kind.items()},
-        top_ops=[dict(op=n, cpu_s=ns / 1e9, jax_op=names.get(n, "")) for n, ns in per_op.most_common(top)],
+        top_ops=[dict(op=n, cpu_s=ns / 1e9, jax_op=ops.get(n, ("",))[0]) for n, ns in per_op.most_common(top)],
     )
 
 
@@ -845,38 +903,110 @@ def profile_jax(system: JaxSystem, batch: Batch, repeats: int) -> dict[str, Any]
     res: dict[str, Any] = {}
     _log("profile: train step trace")
     one, info = system.stepper([batch])
-    base = measure(one, repeats, warmup=1)
-    res["train_step"] = dict(base, **info)
     res["trace"] = trace_breakdown(one, one.compiled)  # type: ignore[attr-defined]
-    res["dropout_variants"] = {}
+    variants = {"default (threefry2x32 key)": one}
     for label, impl in (("no dropout (upper bound of any PRNG change)", None),
                         ("unsafe_rbg key", "unsafe_rbg")):
         _log(f"profile: train step, {label}")
-        one_v, info_v = system.stepper([batch], system.make_step(impl))
-        t = measure(one_v, repeats, warmup=1)
-        res["dropout_variants"][label] = dict(median_s=t["median_s"], times_s=t["times_s"],
-                                              speedup_vs_default=base["median_s"] / t["median_s"])
+        variants[label] = system.stepper([batch], system.make_step(impl))[0]
+        variants[label]()
+    times = measure_interleaved(variants, repeats)
+    base = times.pop("default (threefry2x32 key)")
+    res["train_step"] = dict(base, **info)
+    res["dropout_variants"] = {k: dict(t, speedup_vs_default=base["median_s"] / t["median_s"])
+                               for k, t in times.items()}
+    _log("profile: layer norm variants")
+    # The variants below take 0.05-1 s a call: more repetitions, for steadier medians.
+    res["layer_norm_variants"] = _layer_norm_variants(tuple(batch.lane_vectors.shape), max(15, repeats))
     _log("profile: subgraph variants")
     agents, lanes = jax.jit(lambda p, b: system.model.apply(
         {"params": p}, b, method=lambda m, b: (m.agent_subgraph(b.agent_vectors, b.agent_vector_mask),
                                                m.lane_subgraph(b.lane_vectors, b.lane_vector_mask))))(
         system.params, batch)
+    def module_fn(name):  # the model's own subgraph, as a function of its weights
+        sub = {"agents": "agent_subgraph", "lanes": "lane_subgraph"}[name]
+        return lambda q, v, m: system.model.apply(
+            {"params": {**system.params, sub: q}}, v, m, method=lambda mod, v, m: getattr(mod, sub)(v, m))
+
     res["subgraph_variants"] = {
         "agents": _subgraph_variants(system.params["agent_subgraph"], batch.agent_vectors,
-                                     batch.agent_vector_mask, agents, repeats),
+                                     batch.agent_vector_mask, agents, max(7, repeats), module_fn("agents")),
         "lanes": _subgraph_variants(system.params["lane_subgraph"], batch.lane_vectors,
-                                    batch.lane_vector_mask, lanes, repeats),
+                                    batch.lane_vector_mask, lanes, max(7, repeats), module_fn("lanes")),
     }
     return res
 
 
-def _subgraph_variants(p: dict, vectors, mask, reference, repeats: int) -> dict[str, Any]:
+def _layer_norm_variants(shape: tuple[int, ...], repeats: int) -> dict[str, Any]:
+    """LayerNorm forward + backward (w.r.t. input, scale and bias) on a (..., 128) tensor of
+    the lane subgraph's size: the model's flax LayerNorm vs the same function with a
+    hand-written VJP (dx = rstd·(g − mean(g) − x̂·mean(g·x̂)), g = dy·scale), which is the
+    fused formula torch's native layer_norm backward uses."""
+    import jax
+    import jax.numpy as jnp
+
+    from adapt_jax.model.mlp import LN_EPS, layer_norm
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal(shape, np.float32))
+    w = jnp.asarray(rng.standard_normal(shape, np.float32))  # a non-trivial cotangent
+    scale = jnp.asarray(1 + 0.1 * rng.standard_normal(shape[-1:], np.float32))
+    bias = jnp.asarray(0.1 * rng.standard_normal(shape[-1:], np.float32))
+    module = layer_norm()
+
+    def flax_ln(x, scale, bias):
+        return module.apply({"params": {"scale": scale, "bias": bias}}, x)
+
+    def stats(x):
+        mu = x.mean(-1, keepdims=True)
+        rstd = jax.lax.rsqrt(((x - mu) ** 2).mean(-1, keepdims=True) + LN_EPS)
+        return (x - mu) * rstd, rstd
+
+    @jax.custom_vjp
+    def fused_ln(x, scale, bias):
+        return stats(x)[0] * scale + bias
+
+    def fwd(x, scale, bias):
+        xhat, rstd = stats(x)
+        return xhat * scale + bias, (xhat, rstd, scale)
+
+    def bwd(res, dy):
+        xhat, rstd, scale = res
+        g = dy * scale
+        dx = rstd * (g - g.mean(-1, keepdims=True) - xhat * (g * xhat).mean(-1, keepdims=True))
+        lead = tuple(range(dy.ndim - 1))
+        return dx, (dy * xhat).sum(lead), dy.sum(lead)
+
+    fused_ln.defvjp(fwd, bwd)
+    res: dict[str, Any] = dict(shape=list(shape))
+    calls, grads = {}, {}
+    for name, f in (("flax", flax_ln), ("custom_vjp", fused_ln)):
+        g = jax.jit(jax.grad(lambda x, s, b, f=f: jnp.sum(f(x, s, b) * w), argnums=(0, 1, 2)))
+        compiled = g.lower(x, scale, bias).compile()
+        grads[name] = [np.asarray(a) for a in compiled(x, scale, bias)]
+        calls[name] = lambda c=compiled: jax.block_until_ready(c(x, scale, bias))
+        res[name] = dict(flops=_flops(compiled))
+    for name, t in measure_interleaved(calls, repeats).items():
+        res[name].update(forward_backward_s=t["median_s"], times_s=t["times_s"])
+    res["custom_vjp"]["speedup_vs_flax"] = res["flax"]["forward_backward_s"] / res["custom_vjp"]["forward_backward_s"]
+    res["custom_vjp"]["max_rel_grad_diff"] = max(
+        float(np.abs(a - b).max() / np.abs(a).max()) for a, b in zip(grads["flax"], grads["custom_vjp"]))
+    return res
+
+
+def _subgraph_variants(p: dict, vectors, mask, reference, repeats: int,
+                       model_fn: Optional[Callable] = None) -> dict[str, Any]:
     """The polyline subgraph written four ways, each timed forward + backward (w.r.t. its
-    weights) and checked against the model's output:
-      model        as the model computes it (128-wide input, concat of the pooled feature);
-      narrow       only the input columns that are ever non-zero (layer-0 kernel rows sliced);
-      split        narrow + W·[h; pool] = W_h·h + (W_p·pool) broadcast, no concat;
-      packed       split + the real vectors packed without per-polyline padding (segment max)."""
+    weights) and checked against the model's output (`reference`):
+      concat       the official formulation: 128-wide input, the pooled feature broadcast and
+                   concatenated to every vector (the project's model before commit 1be5a9b);
+      narrow       concat with only the input columns that are ever non-zero (layer-0 kernel
+                   rows sliced);
+      split        narrow + W·[h; pool] = W_h·h + (W_p·pool) broadcast, no concat (what the
+                   model's subgraph now does, but with narrow inputs);
+      packed       split + the real vectors packed without per-polyline padding (segment max).
+    `model` (when `model_fn` is given) is the model's own subgraph module, timed the same way;
+    speed-ups are relative to it (else to `concat`)."""
     import jax
     import jax.numpy as jnp
 
@@ -900,7 +1030,7 @@ def _subgraph_variants(p: dict, vectors, mask, reference, repeats: int) -> dict[
     def masked_max(x, m):
         return jnp.max(jnp.where(m[..., None], x, -jnp.inf), axis=-2)
 
-    def model_way(p, v, m):
+    def concat_way(p, v, m):
         h = v
         for i in range(depth):
             h = out(mlp_hidden(h, p[f"layers_{i}"]), p[f"layers_{i}"])
@@ -966,19 +1096,24 @@ def _subgraph_variants(p: dict, vectors, mask, reference, repeats: int) -> dict[
         return jnp.where(has[:, None], feat, 0.0).reshape(*lead, -1)
 
     narrow_v = jnp.asarray(np.asarray(vectors)[..., used])  # as a narrow input layout would store it
-    variants = {"model": (model_way, (vectors, mask)), "narrow": (narrow_way, (narrow_v, mask)),
+    variants = {"concat": (concat_way, (vectors, mask)), "narrow": (narrow_way, (narrow_v, mask)),
                 "split": (split_way, (narrow_v, mask)), "packed": (packed_way, (flat_v, seg))}
     ref = np.asarray(reference)
     res: dict[str, Any] = dict(columns_used=used.tolist(), real_vectors=N, padded_vectors=int(m_np.size))
+    calls = {}
+    if model_fn is not None:
+        variants = {"model": (model_fn, (vectors, mask)), **variants}
     for name, (f, args) in variants.items():
         got = np.asarray(jax.jit(f)(p, *args))
-        g = jax.jit(jax.grad(lambda p, *a: jnp.sum(f(p, *a))))
-        compiled = g.lower(p, *args).compile()
-        t = measure(lambda: jax.block_until_ready(compiled(p, *args)), repeats, warmup=1)
-        res[name] = dict(forward_backward_s=t["median_s"], flops=_flops(compiled),
-                         max_abs_diff_vs_model=float(np.abs(got - ref).max()))
-    for name in ("narrow", "split", "packed"):
-        res[name]["speedup_vs_model"] = res["model"]["forward_backward_s"] / res[name]["forward_backward_s"]
+        compiled = jax.jit(jax.grad(lambda p, *a, f=f: jnp.sum(f(p, *a)))).lower(p, *args).compile()
+        calls[name] = lambda c=compiled, a=args: jax.block_until_ready(c(p, *a))
+        calls[name]()  # warm-up
+        res[name] = dict(flops=_flops(compiled), max_abs_diff_vs_model=float(np.abs(got - ref).max()))
+    for name, t in measure_interleaved(calls, repeats).items():
+        res[name].update(forward_backward_s=t["median_s"], times_s=t["times_s"])
+    base = res["model" if "model" in res else "concat"]["forward_backward_s"]
+    for name in ("concat", "narrow", "split", "packed"):
+        res[name]["speedup_vs_model"] = base / res[name]["forward_backward_s"]
     return res
 
 
@@ -1207,11 +1342,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if "predict" in sections:
         lat_scene = argoverse_like_scene(np.random.default_rng(args.seed + 1), *plan.latency_scene)
         report["predict"] = dict(
-            latency=runner.predict([lat_scene], None, plan.latency_repeats, 3,
+            latency=runner.predict([lat_scene], pad if plan.common_pad else None, plan.latency_repeats, 3,
                                    f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes"),
             throughput=runner.predict(predict_scenes, pad, plan.predict_repeats, 1, f"b{plan.predict_batch}"))
     if "scaling" in sections:
-        report["scaling"] = runner.scaling()
+        report["scaling"] = runner.scaling(pad if plan.common_pad else None)
         plot_path = args.plot or args.out.with_name("scaling.png")
         plot_scaling(report["scaling"], plot_path)
         report["scaling"]["plot"] = str(plot_path)
@@ -1248,6 +1383,8 @@ def _interaction_cases(plan: Plan, data_dir: Optional[Path]) -> list[Any] | str:
     cases = interaction_cases(root, plan.interaction_cases)
     if len(cases) < plan.interaction_batch:
         return f"only {len(cases)} usable INTERACTION cases under {root}"
+    if plan.common_pad:  # quick: the smallest cases, so that the common padding stays small
+        cases = sorted(cases, key=lambda vs: (vs.num_lanes, vs.num_agents))
     return cases[:plan.interaction_batch]
 
 

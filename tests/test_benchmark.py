@@ -60,7 +60,10 @@ def test_classify_op_reads_module_pass_and_kind():
         ("interaction_module/LL", "forward", "dropout RNG")
     assert f("jit(step)/jvp(ADAPT)/agent_subgraph/layers_1/layer1/dot_general", "ynn_fusion.2") == \
         ("agent_subgraph", "forward", "matmul")
-    assert f("jit(step)/add", "multiply_add_fusion.1") == ("optimizer (adam)", "update", "other elementwise/reduce")
+    assert f("jit(step)/add", "multiply_add_fusion.1") == \
+        ("optimizer/other (outside the model)", "update", "other elementwise/reduce")
+    # a fusion that contains a matmul counts as matmul, whatever its root
+    assert f("jit(step)/jvp(ADAPT)/lane_subgraph/layers_0/norm/reduce_sum", "ynn_fusion.3", True)[2] == "matmul"
 
 
 @pytest.mark.slow
@@ -115,3 +118,16 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
             for name in systems:
                 _check_timing(it[part][name], f"interaction.{part}.{name}")
     assert "|" in bm.table(r)
+
+
+def test_trace_breakdown_attributes_op_time():
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.ones((256, 256), jnp.float32)
+    compiled = jax.jit(lambda x: jnp.tanh(x @ x).sum()).lower(x).compile()
+    r = bm.trace_breakdown(lambda: compiled(x).block_until_ready(), compiled, runs=2)
+    assert _positive(r["op_cpu_s_per_call"]) and _positive(r["wall_per_call_s"])
+    assert r["top_ops"] and all(_positive(o["cpu_s"]) for o in r["top_ops"])
+    assert abs(sum(v["share"] for v in r["by_kind"].values()) - 1) < 1e-6
+    assert "matmul" in r["by_kind"]
