@@ -36,10 +36,10 @@ class CheckpointError(RuntimeError):
 
 
 def _manager(directory: Path, max_to_keep: Optional[int], create: bool = True) -> ocp.CheckpointManager:
-    """`create=False`: open for reading only (no folder created, no clean-up)."""
+    """`create=False`: for reading (no folder created, no clean-up of temporary folders)."""
     options = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False,
-        cleanup_tmp_directories=create, read_only=not create)
+        cleanup_tmp_directories=create)
     handlers = {name: ocp.JsonCheckpointHandler() if name == "meta" else ocp.StandardCheckpointHandler()
                 for name in ITEMS}
     return ocp.CheckpointManager(directory.absolute(), options=options, item_handlers=handlers)
@@ -71,7 +71,7 @@ class Checkpointer:
     """The training checkpoints of one workdir: last `keep_last` plus the best one."""
 
     def __init__(self, workdir: PathLike, keep_last: int = 3):
-        self.workdir = Path(workdir)
+        self.workdir = Path(workdir).absolute()
         self.latest_dir = self.workdir / "checkpoints"
         self.best_dir = self.workdir / "best"
         self._latest = _manager(self.latest_dir, keep_last)

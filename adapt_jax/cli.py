@@ -165,9 +165,9 @@ def cmd_eval(args) -> int:
     import dataclasses
 
     from adapt_jax.checkpoint import restore_for_inference
-    from adapt_jax.evaluate import evaluate, format_table, make_eval_step
-    from adapt_jax.model.adapt import ADAPT
-    from adapt_jax.train import Subset, _clean, bucket_spec, build_datasets, eval_batches
+    from adapt_jax.evaluate import evaluate, format_table
+    from adapt_jax.train import (Subset, _clean, _step_key, batch_putter, bucket_spec, build_datasets,
+                                 check_batch_size, compiled_steps, eval_batches, make_mesh, replicate)
 
     if args.batch_size is not None and args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
@@ -177,18 +177,20 @@ def cmd_eval(args) -> int:
     variables, cfg = restore_for_inference(args.checkpoint, which=args.which)
     if source is None:
         dc = dataclasses.replace(cfg.data, max_scenes=args.max_scenes or cfg.data.max_scenes)
-        _, scenes = build_datasets(dc)
+        _, scenes = build_datasets(dc, train=False)
         if args.max_scenes is not None:
             scenes = Subset(scenes, range(min(len(scenes), args.max_scenes)))
     else:
         scenes = _scenes(cfg, source[0], source[1], args.max_scenes)
     if len(scenes) == 0:
         raise CLIError("no scenes to evaluate")
-    model = ADAPT(cfg.model)
-    step = make_eval_step(model, cfg.train.multi_agent)
+    mesh = make_mesh()  # data-parallel like training (and the same compiled step)
     batch_size = args.batch_size or cfg.train.batch_size
+    check_batch_size(batch_size, mesh, "--batch-size")
+    step = compiled_steps(cfg.model, _step_key(cfg.train), mesh).eval_step
     with eval_batches(scenes, batch_size, bucket_spec(cfg.data)) as batches:
-        res = evaluate(step, variables, batches, multi_agent=cfg.train.multi_agent)
+        res = evaluate(step, replicate(variables, mesh), batches, multi_agent=cfg.train.multi_agent,
+                       put=batch_putter(mesh))
     out = _clean(res.to_json())
     print(format_table(out))
     if args.out:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Optional, Sequence
 
 import matplotlib
 
@@ -58,9 +58,10 @@ def plot_scene(
     target_valid = np.asarray(b.target_valid)[0]
     traj, probs, scored = np.asarray(example.trajectories), np.asarray(example.probs), np.asarray(example.scored)
 
+    K = traj.shape[1]
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
     segs = _lane_segments(np.asarray(b.lane_vectors)[0], np.asarray(b.lane_vector_mask)[0])
-    ax.add_collection(LineCollection(segs, colors="0.78", linewidths=1.0, zorder=1))
+    ax.add_collection(LineCollection(segs, colors="0.7", linewidths=1.3, zorder=1))
 
     focus = []  # points that set the view: scored agents' tracks, truths and predictions
     for a in np.flatnonzero(agent_mask):
@@ -82,18 +83,20 @@ def plot_scene(
         if is_scored:
             focus.append(track)
     scored_idx = [int(a) for a in np.flatnonzero(scored & agent_mask)][:max_agents_with_modes]
-    K = traj.shape[1]
+    main = scored_idx[0] if scored_idx else None  # its modes are drawn bold, named in the legend
     for a in scored_idx:
         order = np.argsort(-probs[a])
         start = _agent_track(agent_vectors[a], agent_vector_mask[a])[-1:]
+        bold = a == main
         for k in order:
             line = np.concatenate([start, traj[a, k]], 0)
             p = float(probs[a, k])
-            label = f"mode {k}: p={p:.2f}" if a == scored_idx[0] else None
-            ax.plot(line[:, 0], line[:, 1], color=MODE_COLORS[k % len(MODE_COLORS)],
-                    lw=1.4, alpha=0.35 + 0.65 * p, zorder=6, label=label)
-            ax.plot(*traj[a, k, -1], "*", color=MODE_COLORS[k % len(MODE_COLORS)],
-                    ms=4 + 10 * p, zorder=7)
+            color = MODE_COLORS[k % len(MODE_COLORS)]
+            ax.plot(line[:, 0], line[:, 1], color=color, lw=2.0 if bold else 0.9,
+                    alpha=(0.4 + 0.6 * p) if bold else (0.2 + 0.5 * p), zorder=7 if bold else 6,
+                    label=f"mode {k}: p={p:.2f}" if bold else None)
+            ax.plot(*traj[a, k, -1], "*" if bold else "o", color=color,
+                    ms=(5 + 10 * p) if bold else (2 + 4 * p), zorder=8 if bold else 6)
             focus.append(traj[a, k])
     if focus:
         pts = np.concatenate([f for f in focus if len(f)], 0)
@@ -106,8 +109,13 @@ def plot_scene(
     ax.set_ylabel("y (m)")
     n_scored = int((scored & agent_mask).sum())
     head = title or getattr(example, "name", "") or "validation scene"
-    ax.set_title(f"{head}\n{int(agent_mask.sum())} agents, {n_scored} scored; "
-                 f"modes of agent {scored_idx[0] if scored_idx else '-'} in the legend", fontsize=9)
+    detail = ""
+    if main is not None and target_valid[main].any():
+        last = np.flatnonzero(target_valid[main])[-1]
+        fde = np.linalg.norm(traj[main, :, last] - targets[main, last], axis=-1).min()
+        detail = f", its minFDE_{K} = {fde:.2f} m"
+    ax.set_title(f"{head}\n{int(agent_mask.sum())} agents, {n_scored} scored; bold: modes of agent "
+                 f"{main if main is not None else '-'}{detail}", fontsize=9)
     handles, labels = ax.get_legend_handles_labels()
     if handles:
         ax.legend(handles, labels, fontsize=7, loc="upper left", framealpha=0.85)
@@ -158,6 +166,8 @@ def plot_loss_curve(log_path, path) -> Path:
     ax2.plot(x, y, "o-", color="tab:green", lw=1.2, ms=4, label="validation minFDE_6")
     x, y = _finite([r["step"] for r in va], [r.get("minADE_6") for r in va])
     ax2.plot(x, y, "s--", color="tab:olive", lw=1.0, ms=3, label="validation minADE_6")
+    x, y = _finite([r["step"] for r in va], [r.get("cv_minFDE_6") for r in va])
+    ax2.plot(x, y, ":", color="0.4", lw=1.2, label="constant velocity FDE")
     ax2.set_xlabel("step")
     ax2.set_ylabel("m")
     ax2.set_title("validation displacement errors")

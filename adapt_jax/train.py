@@ -29,7 +29,7 @@ import time
 import warnings
 import zlib
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import flax.struct
 import jax
@@ -119,8 +119,10 @@ def make_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
 def check_batch_size(batch_size: int, mesh: Mesh, what: str = "train.batch_size") -> None:
     n = mesh.devices.size
     if batch_size % n:
+        fix = n * max(1, round(batch_size / n))
+        hint = f"{what} {fix}" if what.startswith("-") else f"--set {what}={fix}"
         raise ConfigError(f"{what}={batch_size} is not divisible by the {n} devices; "
-                          f"use a multiple of {n} (e.g. --set {what}={n * max(1, round(batch_size / n))})")
+                          f"use a multiple of {n} (e.g. {hint})")
 
 
 def batch_putter(mesh: Mesh) -> Callable[[Batch], Batch]:
@@ -151,16 +153,29 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 def init_params(model: ADAPT, key: jax.Array) -> dict:
     """Trainable parameters of `model` (the "official" collection is left out)."""
     sample = empty_batch(1, 1, 1, 1, 1, model.config.num_future)
-    return jax.jit(lambda k: model.init({"params": k}, sample)["params"])(key)
+    return model.init({"params": key}, sample)["params"]
 
 
-def init_state(model: ADAPT, tx: optax.GradientTransformation, seed: int, mesh: Optional[Mesh] = None) -> TrainState:
-    """Fresh state: params from fold_in(PRNGKey(seed), 0), dropout base key fold_in(..., 1)."""
-    root = jax.random.PRNGKey(seed)
-    params = init_params(model, jax.random.fold_in(root, 0))
-    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                       rng=jax.random.fold_in(root, 1))
-    return replicate(state, mesh) if mesh is not None else state
+def make_init(model: ADAPT, tx: optax.GradientTransformation, mesh: Optional[Mesh] = None):
+    """Jitted `init(seed) -> TrainState`: params from fold_in(PRNGKey(seed), 0), the dropout
+    base key fold_in(PRNGKey(seed), 1), Adam state; replicated over `mesh`."""
+
+    def init(seed):
+        root = jax.random.PRNGKey(seed)
+        params = init_params(model, jax.random.fold_in(root, 0))
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
+                          rng=jax.random.fold_in(root, 1))
+
+    if mesh is None:
+        return jax.jit(init)
+    return jax.jit(init, out_shardings=NamedSharding(mesh, P()))
+
+
+def init_state(model: ADAPT, tx: optax.GradientTransformation, seed: int, mesh: Optional[Mesh] = None,
+               init_fn=None) -> TrainState:
+    """A fresh TrainState (see `make_init`; pass `init_fn` to reuse a compiled one)."""
+    init_fn = make_init(model, tx, mesh) if init_fn is None else init_fn
+    return init_fn(jnp.asarray(seed, jnp.uint32))
 
 
 def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: optax.Schedule,
@@ -179,7 +194,7 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
             return adapt_loss(out, batch, multi_agent)
 
         (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
@@ -196,15 +211,24 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
     return jax.jit(train_step, donate_argnums=0, in_shardings=(repl, data), out_shardings=(repl, repl))
 
 
+class Steps(NamedTuple):
+    model: ADAPT
+    tx: optax.GradientTransformation
+    train_step: Callable  # (state, batch) -> (state, metrics), see make_train_step
+    eval_step: Callable  # (variables, batch) -> dict, see adapt_jax.evaluate.make_eval_step
+    init: Callable  # seed -> TrainState, see make_init
+
+
 @functools.lru_cache(maxsize=8)
-def compiled_steps(model_cfg, tc: TrainConfig, mesh: Optional[Mesh]):
-    """(model, tx, train_step, eval_step) for a config, built once per process: runs of the
-    same config (e.g. a resume in the same process) reuse the compiled steps. Only fields
-    that shape the computation are part of the key."""
+def compiled_steps(model_cfg, tc: TrainConfig, mesh: Optional[Mesh]) -> Steps:
+    """The jitted functions of a config, built once per process, so that runs of the same
+    config (a resume in the same process, `adapt-jax eval` after training in tests) reuse
+    their compilations. Only the fields that shape the computation are part of the key:
+    pass `_step_key(tc)`."""
     model = ADAPT(model_cfg)
     tx, schedule = make_optimizer(tc)
-    return (model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh),
-            make_eval_step(model, tc.multi_agent, mesh))
+    return Steps(model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh),
+                 make_eval_step(model, tc.multi_agent, mesh), make_init(model, tx, mesh))
 
 
 def _step_key(tc: TrainConfig) -> TrainConfig:
@@ -275,9 +299,10 @@ def _split(ds: Sequence[VectorizedScene], fraction: float) -> tuple[Subset, Subs
     return Subset(ds, np.flatnonzero(~flags)), Subset(ds, np.flatnonzero(flags))
 
 
-def build_datasets(dc: DataConfig, *, progress: bool = False
+def build_datasets(dc: DataConfig, *, progress: bool = False, train: bool = True
                    ) -> tuple[Sequence[VectorizedScene], Sequence[VectorizedScene]]:
-    """(train, val) vectorized scenes of `dc`.
+    """(train, val) vectorized scenes of `dc` (`train=False`: the training part is left
+    empty where it can be skipped, e.g. to evaluate).
 
     synthetic: scenes 0..num_train-1 of `synthetic_seed` for training, the next num_val for
     validation. Otherwise `path` for training and `val_path` for validation; without
@@ -286,36 +311,39 @@ def build_datasets(dc: DataConfig, *, progress: bool = False
     common = dict(max_scenes=dc.max_scenes, progress=progress)
     if dc.format != "synthetic" and dc.path is None:
         raise ConfigError(f"data.path is required for format {dc.format!r} (e.g. --set data.path=DIR)")
+    none: Sequence[VectorizedScene] = []
     if dc.format == "synthetic":
         base = dict(dc.load_options, seed=dc.synthetic_seed)
-        train = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_train, start=0), dc,
-                            extra_focals=dc.extra_focals, what="train", **common)
-        val = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_val, start=dc.num_train), dc,
-                          extra_focals=False, what="val", **common)
+        train_ds = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_train, start=0), dc,
+                               extra_focals=dc.extra_focals, what="train", **common) if train else none
+        val_ds = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_val, start=dc.num_train), dc,
+                             extra_focals=False, what="val", **common)
     elif dc.val_path is not None:
-        train = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=dc.extra_focals,
-                            what="train", **common)
-        val = _vectorized(dc.format, dc.val_path, dict(dc.load_options), dc, extra_focals=False,
-                          what="val", **common)
+        train_ds = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=dc.extra_focals,
+                               what="train", **common) if train else none
+        val_ds = _vectorized(dc.format, dc.val_path, dict(dc.load_options), dc, extra_focals=False,
+                             what="val", **common)
     elif dc.format == "interaction":
         opts = dict(dc.load_options, val_fraction=dc.val_fraction)
-        train = _vectorized(dc.format, dc.path, dict(opts, split="train"), dc,
-                            extra_focals=dc.extra_focals, what="train", **common)
-        val = _vectorized(dc.format, dc.path, dict(opts, split="val"), dc, extra_focals=False,
-                          what="val", **common)
+        train_ds = _vectorized(dc.format, dc.path, dict(opts, split="train"), dc,
+                               extra_focals=dc.extra_focals, what="train", **common) if train else none
+        val_ds = _vectorized(dc.format, dc.path, dict(opts, split="val"), dc, extra_focals=False,
+                             what="val", **common)
     else:
-        train_all = _vectorized(dc.format, dc.path, dict(dc.load_options), dc,
-                                extra_focals=dc.extra_focals, what="scenes", **common)
-        train, _ = _split(train_all, dc.val_fraction)
-        plain = train_all if not dc.extra_focals else _vectorized(
-            dc.format, dc.path, dict(dc.load_options), dc, extra_focals=False, what="val", **common)
-        _, val = _split(plain, dc.val_fraction)
-    if len(train) == 0:
+        plain = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=False,
+                            what="scenes", **common)
+        _, val_ds = _split(plain, dc.val_fraction)
+        train_ds = none
+        if train:
+            every = plain if not dc.extra_focals else _vectorized(
+                dc.format, dc.path, dict(dc.load_options), dc, extra_focals=True, what="train", **common)
+            train_ds, _ = _split(every, dc.val_fraction)
+    if train and len(train_ds) == 0:
         raise DataError(dc.path or dc.format, "no training scenes")
-    if len(val) == 0:
+    if len(val_ds) == 0:
         raise DataError(dc.val_path or dc.path or dc.format,
                         "no validation scenes (set data.val_path or a larger data.val_fraction)")
-    return train, val
+    return train_ds, val_ds
 
 
 def make_augment(dc: DataConfig) -> Optional[Callable]:
@@ -436,19 +464,21 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
 
     train_ds, val_ds = build_datasets(dc, progress=progress)
     spec = bucket_spec(dc)
-    model, tx, step_fn, eval_step = compiled_steps(cfg.model, _step_key(tc), mesh)
-    state = init_state(model, tx, tc.seed, mesh)
+    model, tx, step_fn, eval_step, init_fn = compiled_steps(cfg.model, _step_key(tc), mesh)
+    state = init_state(model, tx, tc.seed, mesh, init_fn)
     drop_last = len(train_ds) >= tc.batch_size
     it = PrefetchIterator(train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
                           augment=make_augment(dc), prefetch=dc.prefetch)
     log = JsonlLog(workdir / "log.jsonl", enabled=primary)
     best: Optional[float] = None
     elapsed0 = 0.0
+    window: list[dict] = []  # training metrics since the last log record
     if resuming:
         state, meta = ckpt.restore(state)
         it.restore(meta["data"])
         best = meta.get("best")
         elapsed0 = float(meta.get("elapsed_s", 0.0))
+        window = list(meta.get("window", []))
         log.truncate_after(int(state.step))
     else:
         log.truncate_after(-1)
@@ -466,10 +496,9 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
 
     def meta() -> dict:
         return dict(step=step, rng=np.asarray(jax.device_get(state.rng)).tolist(), data=it.state(),
-                    val=_clean(last_val), best=best, best_metric=tc.best_metric,
+                    val=_clean(last_val), best=best, best_metric=tc.best_metric, window=window,
                     elapsed_s=elapsed0 + time.perf_counter() - t_start)
 
-    window: list[dict] = []
     bar = tqdm(total=tc.num_steps, initial=step, unit="step", desc="train", disable=not (progress and primary),
                dynamic_ncols=True)
     try:
@@ -498,7 +527,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                            and elapsed0 + time.perf_counter() - t_start >= tc.time_budget_s)
             if tc.eval_every and step % tc.eval_every == 0 and step < tc.num_steps and not over_budget:
                 res = run_eval(tc.eval_batches)
-                last_val = dict(res.metrics, val_loss=res.loss)
+                last_val = dict(res.metrics, val_loss=res.loss, cv_minADE_6=res.constant_velocity["minADE_6"],
+                                cv_minFDE_6=res.constant_velocity["minFDE_6"])
                 log.write(dict(kind="val", step=step, **_clean(last_val)))
                 best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or over_budget:
@@ -513,7 +543,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         if int(ckpt.latest_step() or -1) != step:  # e.g. a resumed run that was already done
             ckpt.save(state, meta())
         res = run_eval(None, num_examples=tc.num_plots)
-        last_val = dict(res.metrics, val_loss=res.loss)
+        last_val = dict(res.metrics, val_loss=res.loss, cv_minADE_6=res.constant_velocity["minADE_6"],
+                        cv_minFDE_6=res.constant_velocity["minFDE_6"])
         log.write(dict(kind="val", step=step, final=True, **_clean(last_val)))
         best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
         summary = _clean(res.to_json())

@@ -2,7 +2,15 @@
 traffic scenes, sized to train in about 5 minutes on 2 CPU cores.
 
     adapt-jax train                                   # this config, workdir runs/synthetic
-    adapt-jax train --set train.num_steps=200         # shorter
+    adapt-jax train --set train.num_steps=500         # a shorter run
+
+Sizing (measured on the 2-core development machine, see the report of the training issue):
+- a small model (hidden 32, one interaction round, two subgraph layers) and one padding
+  bucket per dimension (16 agents, 64 lane segments), so the step compiles once;
+- up to 16 vehicles per scene and lane points 4 m apart keep scenes inside that bucket;
+- dropout and augmentation are off: in a run this short they only slow the fit (the
+  real-data configs keep the official recipe);
+- Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps.
 """
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
@@ -10,25 +18,28 @@ from adapt_jax.model.adapt import ModelConfig
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(hidden=64, num_heads=4, depth=2, subgraph_depth=3, head="adaptive"),
+        model=ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0),
         data=DataConfig(
             format="synthetic",
             frame="scene",
-            num_train=2000,
+            load_options={"max_agents": 16, "lane_spacing": 4.0},
+            num_train=4000,
             num_val=200,
             synthetic_seed=0,
-            agent_buckets=(32,),
-            lane_buckets=(128,),
+            agent_buckets=(16,),
+            lane_buckets=(64,),
+            augment_scale=False,
+            augment_drop_static=False,
         ),
         train=TrainConfig(
             batch_size=16,
-            learning_rate=1e-3,
-            num_steps=1000,
+            learning_rate=3e-3,
+            num_steps=2400,
             multi_agent=True,
-            log_every=25,
-            eval_every=250,
-            eval_batches=4,
-            checkpoint_every=250,
+            log_every=50,
+            eval_every=800,
+            eval_batches=8,
+            checkpoint_every=400,
             keep_last=2,
         ),
     )

@@ -13,7 +13,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from adapt_jax.checkpoint import Checkpointer, restore_for_inference
@@ -86,8 +85,8 @@ def _batches(cfg: Config, n: int):
 def test_train_step_metrics_and_the_non_finite_guard():
     cfg = tiny_config()
     mesh = T.make_mesh()
-    model, tx, step_fn, _ = T.compiled_steps(cfg.model, T._step_key(cfg.train), mesh)
-    state = T.init_state(model, tx, 0, mesh)
+    steps = T.compiled_steps(cfg.model, T._step_key(cfg.train), mesh)
+    state, step_fn = T.init_state(steps.model, steps.tx, 0, mesh, steps.init), steps.train_step
     put = T.batch_putter(mesh)
     good, = _batches(cfg, 1)
     state, m = step_fn(state, put(good))
@@ -108,20 +107,31 @@ def test_train_step_metrics_and_the_non_finite_guard():
 
 
 _DEVICES_SCRIPT = textwrap.dedent("""
-    import json, os, sys
+    import dataclasses, json, os, sys
     sys.path.insert(0, {tests!r})
-    import jax, numpy as np
+    import jax, numpy as np, optax
     from adapt_jax import train as T
+    from adapt_jax.model.adapt import ADAPT
     from adapt_jax.config import ConfigError
     from test_train import tiny_config, _batches
 
     assert jax.device_count() == 4, jax.devices()
-    cfg = tiny_config(batch_size=8)
+    cfg = tiny_config(batch_size=8, learning_rate=0.05)
+    # dropout off: its RNG doubles the compile time of the two meshes' steps (dropout with
+    # resume is covered in-process by test_stop_and_resume_is_bitwise_equal...)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dropout=0.0),
+                              data=dataclasses.replace(cfg.data, num_train=16))
     batches = _batches(cfg, 2)
     out = {{}}
+    # SGD, not Adam: a parameter whose true gradient is 0 (the mode-score output bias:
+    # softmax cross-entropy gradients sum to 0 over the modes) gets float32 reduction-order
+    # noise that Adam's m/sqrt(v) scales up to +-lr, in any two programs. SGD keeps the
+    # parameters a faithful record of the gradients. The sharding is the same either way.
+    model, schedule = ADAPT(cfg.model), T.lr_schedule(cfg.train)
+    tx = optax.sgd(schedule)
     for n in (1, 4):
         mesh = T.make_mesh(jax.devices()[:n])
-        model, tx, step_fn, _ = T.compiled_steps(cfg.model, T._step_key(cfg.train), mesh)
+        step_fn = T.make_train_step(model, tx, schedule, True, mesh)
         state = T.init_state(model, tx, 0, mesh)
         put = T.batch_putter(mesh)
         losses, norms = [], []
@@ -145,6 +155,7 @@ _DEVICES_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_one_device_and_four_host_devices_agree(tmp_path):
     script = _DEVICES_SCRIPT.format(tests=str(REPO / "tests"), out=str(tmp_path))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
@@ -182,6 +193,7 @@ def _log_records(workdir: Path):
     return recs
 
 
+@pytest.mark.slow
 def test_stop_and_resume_is_bitwise_equal_to_an_uninterrupted_run(tmp_path):
     cfg = tiny_config()  # dropout 0.1, scaling and static-agent-drop augmentation on
     full = T.train(cfg, tmp_path / "full", progress=False)
@@ -215,7 +227,7 @@ def test_resume_refuses_a_different_config(tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    cfg = tiny_config(checkpoint_every=2)
+    cfg = tiny_config(checkpoint_every=2, eval_every=0)  # every `put` is a training batch
     real_putter = T.batch_putter
 
     def poisoning_putter(mesh):
