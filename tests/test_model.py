@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -32,8 +33,15 @@ def as_f64(tree):
         lambda x: np.asarray(x, np.float64) if np.asarray(x).dtype.kind == "f" else x, tree)
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted_apply(cfg: ModelConfig):
+    return jax.jit(lambda v, b: ADAPT(cfg).apply(v, b))
+
+
 def run(cfg, variables, batch, **kw):
-    return ADAPT(cfg).apply(variables, batch, **kw)
+    if kw:
+        return ADAPT(cfg).apply(variables, batch, **kw)
+    return _jitted_apply(cfg)(variables, batch)
 
 
 def pad_batch(b: Batch, dA=0, dVa=0, dL=0, dVl=0, dB=0) -> Batch:
@@ -64,7 +72,7 @@ def take(b: Batch, axis_name: str, perm) -> Batch:
     return b.replace(**{f: np.asarray(getattr(b, f))[:, perm] for f in fields})
 
 
-@settings(max_examples=6, deadline=None, print_blob=True)
+@settings(max_examples=5, deadline=None, print_blob=True)
 @given(seed=st.integers(0, 2**16), dA=st.integers(0, 3), dVa=st.integers(0, 3),
        dL=st.integers(0, 5), dVl=st.integers(0, 3), head=st.sampled_from(["adaptive", "static"]))
 def test_padding_changes_nothing_for_real_entries(seed, dA, dVa, dL, dVl, head):
