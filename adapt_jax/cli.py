@@ -321,6 +321,13 @@ def _benchmark(argv: Sequence[str]) -> int:
     return int(benchmark.main(list(argv)) or 0)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """`warnings.showwarning` for the command line: `adapt-jax: warning: ...`, no source line."""
+    lines = str(message).strip().splitlines()
+    kind = "" if category is UserWarning else f"{category.__name__}: "
+    print(f"{PROG}: warning: {kind}{lines[0] if lines else category.__name__}", file=file or sys.stderr, flush=True)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     raw = list(sys.argv[1:] if argv is None else argv)
     if raw[:1] == ["benchmark"]:  # its own parser (scripts/benchmark.py takes the same options)
@@ -337,6 +344,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     asyncio_level = quiet.level
     if not debug:
         quiet.setLevel(logging.CRITICAL)
+    if argv is None and not debug:  # the real command: each warning is one line
+        warnings.showwarning = _one_line_warning
     code = 1
     try:
         code = args.func(args)

@@ -71,6 +71,8 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Mapping, Op
 
 import numpy as np
 
+from adapt_jax.jsonio import write_json
+
 if TYPE_CHECKING:  # heavy imports (jax) happen inside the functions that need them
     from adapt_jax.config import Config, DataConfig
     from adapt_jax.data import Scene, VectorizedScene
@@ -380,21 +382,6 @@ def _read_json(path: Path) -> Optional[dict]:
         return None
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_plain) + "\n")
-    os.replace(tmp, path)
-
-
-def _plain(x):
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serializable: {type(x).__name__}")
-
-
 def _finite_or_none(d: Mapping[str, Any]) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
@@ -459,7 +446,7 @@ def run_one(cfg: "Config", workdir: Path, *, sigmas: Sequence[float], val: Optio
             log(f"  sigma {sigma:g}: {_brief(res.metrics)}")
         rec["noise"] = dict(sorted(noise.items(), key=lambda kv: float(kv[0])))
         rec["noise_s"] = float(rec.get("noise_s") or 0.0) + time.perf_counter() - t0
-    _write_json(rec_path, rec)
+    write_json(rec_path, rec)
     return rec
 
 
@@ -697,7 +684,7 @@ def format_tables(results: dict) -> str:
 def write_results(results: dict, out_dir) -> tuple[Path, Path]:
     """out_dir/results.json and out_dir/results.md."""
     out_dir = Path(out_dir)
-    _write_json(out_dir / "results.json", results)
+    write_json(out_dir / "results.json", results)
     md = out_dir / "results.md"
     md.write_text(format_tables(results))
     return out_dir / "results.json", md

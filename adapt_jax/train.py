@@ -43,6 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
 from adapt_jax import data as data_lib
+from adapt_jax import jsonio
 from adapt_jax.batch import Batch, empty_batch
 from adapt_jax.config import Config, ConfigError, DataConfig, TrainConfig, config_diff, save_config
 from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedScene
@@ -50,6 +51,7 @@ from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, rand
 from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
 from adapt_jax.loss import adapt_loss
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
+from adapt_jax.model.init import torch_like
 
 # Keys that may change between a run and its resume (they do not alter the trajectory of
 # the parameters up to the step already reached).
@@ -156,7 +158,10 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 def init_params(model: ADAPT, key: jax.Array) -> dict:
     """Trainable parameters of `model` (the "official" collection is left out)."""
     sample = empty_batch(1, 1, 1, 1, 1, model.config.num_future)
-    return model.init({"params": key}, sample)["params"]
+    params = model.init({"params": key}, sample)["params"]
+    if model.config.init == "torch":
+        params = torch_like(params, jax.random.fold_in(key, 1))
+    return params
 
 
 def make_init(model: ADAPT, tx: optax.GradientTransformation, mesh: Optional[Mesh] = None):
@@ -402,15 +407,7 @@ class JsonlLog:
     def write(self, record: dict) -> None:
         if self.enabled:
             with open(self.path, "a") as f:
-                f.write(json.dumps(record, default=_json_default) + "\n")
-
-
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+                f.write(json.dumps(record, default=jsonio.plain) + "\n")
 
 
 def _clean(d: dict) -> dict:
@@ -591,7 +588,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
         summary = _clean(res.to_json())
         if primary:
-            _write_json(workdir / "eval.json", summary)
+            jsonio.write_json(workdir / "eval.json", summary)
             plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
         return summary
     finally:
@@ -633,7 +630,3 @@ def _maybe_save_best(ckpt, state: TrainState, val: dict, best: Optional[float], 
     return best
 
 
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, path)

@@ -10,10 +10,11 @@ Sizing (measured on the 2-core development machine, see the report of the traini
 - up to 16 vehicles per scene and lane points 4 m apart keep scenes inside that bucket;
 - dropout and augmentation are off: in a run this short they only slow the fit (the
   real-data configs keep the official recipe);
-- Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps;
-- batch 32 for 2000 steps: measured 5 min 10 s end to end, minFDE_6 0.531 x constant
-  velocity; batch 16 for 3000 steps took 4 min 45 s for 0.641, batch 48 for 1500 steps
-  5 min 27 s for 0.535.
+- Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps (2e-3 and 5e-3
+  measured worse: 0.61 and 0.605 x constant velocity);
+- batch 32 for 2000 steps, the official (torch) initialization: minFDE_6 0.489 x constant
+  velocity (2.546 vs 5.205 m). With flax's lecun-normal init the same run gave 0.531, batch
+  16 x 3000 steps 0.641, batch 48 x 1500 steps 0.535 (README, "Measured runs").
 """
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig

@@ -250,3 +250,25 @@ def test_the_installed_command_exits_1_with_one_line_and_a_traceback_with_debug(
     proc = subprocess.run(argv + ["--debug"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and "Traceback (most recent call last)" in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("adapt_jax.cli.CLIError: ")
+
+
+AV1_CSV = (Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1" / "forecasting" / "1.csv")
+
+
+@pytest.mark.skipif(not AV1_CSV.exists(), reason=f"{AV1_CSV} not found")
+def test_the_installed_command_reports_a_skipped_file_as_one_warning_line(ckpts, tmp_path):
+    """A bad file in an input folder: predictions for the rest, one `adapt-jax: warning:`
+    line naming it and one with the count, no Python warning source lines."""
+    folder = tmp_path / "av1"
+    folder.mkdir()
+    shutil.copy(AV1_CSV, folder / "1.csv")
+    (folder / "2.csv").write_text("TIMESTAMP,TRACK_ID\nnot,a forecasting file\n")
+    argv = [sys.executable, "-m", "adapt_jax", "predict", "--checkpoint", str(ckpts["static"]),
+            "--format", "argoverse1", "--input", str(folder), "--out", str(tmp_path / "p.npz")]
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    warnings_ = [l for l in proc.stderr.splitlines() if "warning" in l.lower()]
+    assert any(l.startswith("adapt-jax: warning: skipping") and "2.csv" in l for l in warnings_), proc.stderr
+    assert any(l.startswith("adapt-jax: warning: ") and "1 of 2" in l for l in warnings_), proc.stderr
+    assert all(l.startswith("adapt-jax: warning: ") for l in warnings_), proc.stderr
+    assert (tmp_path / "p.npz").exists()

@@ -34,10 +34,11 @@ class ModelConfig:
     refinement: bool = True
     interaction_order: str = "iterative"  # | "sequential"
     subgraphs: str = "dual"  # | "shared": one polyline encoder for agents and lanes
+    init: str = "torch"  # U(±1/sqrt(fan_in)) weights and biases as the official model | "flax" (lecun_normal, 0)
 
     def validate(self) -> "ModelConfig":
         choices = dict(head=("adaptive", "static"), interaction_order=("iterative", "sequential"),
-                       subgraphs=("dual", "shared"))
+                       subgraphs=("dual", "shared"), init=("flax", "torch"))
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ValueError(f"model.{key} must be one of {allowed}, got {getattr(self, key)!r}")
@@ -101,9 +102,6 @@ class PackedStep:
 
     def __call__(self, *args, pack: Any = _AUTO):
         return self.fn(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)
-
-    def lower(self, *args, pack: Any = _AUTO):
-        return self.fn.lower(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)
 
 
 class ADAPT(nn.Module):
