@@ -10,8 +10,9 @@ Sizing (measured on the 2-core development machine, see the report of the traini
 - up to 16 vehicles per scene and lane points 4 m apart keep scenes inside that bucket;
 - dropout and augmentation are off: in a run this short they only slow the fit (the
   real-data configs keep the official recipe);
-- Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps (2e-3 and 5e-3
-  measured worse: 0.61 and 0.605 x constant velocity);
+- Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps (with flax init,
+  5e-3 ended at 0.605 x constant velocity, and 2e-3 stood at 0.613 at step 1500 against 3e-3's
+  0.569);
 - batch 32 for 2000 steps, the official (torch) initialization: minFDE_6 0.489 x constant
   velocity (2.546 vs 5.205 m). With flax's lecun-normal init the same run gave 0.531, batch
   16 x 3000 steps 0.641, batch 48 x 1500 steps 0.535 (README, "Measured runs").

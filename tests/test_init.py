@@ -28,7 +28,8 @@ def test_every_linear_layer_is_uniform_within_one_over_sqrt_fan_in():
             assert np.abs(bias).max() <= bound and np.any(bias != 0), layer
     norms = [p for p in flat if "norm" in p[-2]]
     assert norms and all(np.all(flat[p] == (1.0 if p[-1] == "scale" else 0.0)) for p in norms)
-    assert ("interaction_module", "AA_0", "multiheadattention", "key", "bias") not in flat
+    key = ("interaction_module", "AA_0", "multiheadattention", "key")
+    assert key + ("kernel",) in flat and key + ("bias",) not in flat  # no bias is added where there is none
 
 
 def test_layers_draw_independently_and_flax_init_is_kept_on_request():
