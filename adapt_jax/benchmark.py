@@ -6,8 +6,10 @@
     python scripts/benchmark.py --only profile                       # where the JAX time goes
 
 Measured in one process (so every ratio compares numbers taken under the same load):
-  train     forward + backward + Adam steps at batch 64 and 16 (JAX: jitted, donated state,
-            compile time reported separately), medians after warm-up;
+  train     forward + backward + Adam steps at batch 64 and 16 (JAX: the project's jitted
+            step, donated state, sharded over --cpu-devices CPU devices, the gradient
+            accumulated over microbatches of --microbatch scenes; compile time reported
+            separately), medians after warm-up;
   predict   latency of one scene (batch 1, 20 agents, 150 lanes) and throughput at batch 64;
   scaling   one scene with 1..128 agents and 150 lanes: one scene-centric pass (ADAPT) vs an
             agent-centric loop that re-runs the model once per agent on the same scene;
@@ -342,32 +344,53 @@ def official_mapping(scene: SceneDict) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------ systems
 class JaxSystem:
-    """The flax model: jitted forward, and a jitted train step with donated state."""
+    """The flax model through the project's own steps: `train.make_train_step` (jitted,
+    state donated, data-parallel over every local device, the gradient accumulated over
+    microbatches of `microbatch` scenes) and a jitted forward that runs a batch in the same
+    microbatches (`jax.lax.map`), sharded over the devices when the batch divides."""
 
     name = "jax"
 
-    def __init__(self, variables: dict, multi_agent: bool, lr: float, compiler_options: Optional[dict]):
+    def __init__(self, variables: dict, multi_agent: bool, lr: float, compiler_options: Optional[dict],
+                 microbatch: Optional[int] = 16):
         import jax
         import optax
 
         from adapt_jax.interop.convert import official_config
         from adapt_jax.loss import adapt_loss
         from adapt_jax.model import ADAPT
+        from adapt_jax.train import make_mesh
 
         self.jax = jax
-        self.model = ADAPT(official_config(multi_agent))
+        self.config = official_config(multi_agent)
+        self.model = ADAPT(self.config)
         self.params = variables["params"]
         self.multi_agent = multi_agent
+        self.lr = lr
         self.tx = optax.adam(lr)
         self.compiler_options = compiler_options or None
+        self.microbatch = microbatch
+        self.mesh = make_mesh(jax.local_devices())
+        self.devices = self.mesh.devices.size
         self._loss = adapt_loss
-
-        def forward(params, batch, pack):
-            return self.model.apply({"params": params}, batch, deterministic=True, pack=pack)
-
-        self._forward = jax.jit(forward, static_argnums=2)
         self._steps: dict[tuple, Any] = {}
+        self._forwards: dict[tuple, Any] = {}
         self._compiled: dict[tuple, Any] = {}
+
+    def layout(self, batch_size: int) -> tuple[int, int]:
+        """(devices, microbatches) a batch of `batch_size` scenes runs with: sharded when the
+        devices divide it, in microbatches of `self.microbatch` scenes when that divides it."""
+        devices = self.devices if batch_size % self.devices == 0 else 1
+        m = self.microbatch
+        micro = batch_size // m if m and batch_size > m and batch_size % m == 0 and m % devices == 0 else 1
+        return devices, micro
+
+    def _sharding(self, devices: int):
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        if devices == 1:
+            return None, None
+        return NamedSharding(self.mesh, P()), NamedSharding(self.mesh, P("data"))
 
     def pack_for(self, batches: Sequence[Batch], pack_vectors: bool = True):
         """The vector-packing budget that holds every batch of `batches` (None: dense)."""
@@ -375,34 +398,45 @@ class JaxSystem:
             return None
         from adapt_jax.model import PackBudget
 
-        packs = [PackBudget.of(b) for b in batches]
+        devices, micro = self.layout(batches[0].shape["B"])
+        packs = [PackBudget.of(b, devices, micro) for b in batches]
         return PackBudget(*(max(p[i] for p in packs) for i in range(2)))
 
-    def make_step(self, dropout: bool = True):
-        """The jitted train step `(state, batch, pack) -> (state, loss)`, state donated,
-        pack static; `dropout=False` is a profiling variant only."""
-        key = (dropout,)
-        if key in self._steps:
-            return self._steps[key]
-        jax, optax = self.jax, importlib.import_module("optax")
+    def make_step(self, batch_size: int, dropout: bool = True):
+        """The project's jitted train step `(state, batch, pack) -> (state, metrics)` for this
+        batch size's layout; `dropout=False` is a profiling variant only."""
+        devices, micro = self.layout(batch_size)
+        key = (dropout, devices, micro)
+        if key not in self._steps:
+            from adapt_jax.model import ADAPT
+            from adapt_jax.train import make_train_step
 
-        def step(state, batch, pack):
-            params, opt_state, i = state
-            rngs = {"dropout": jax.random.fold_in(jax.random.PRNGKey(0), i)} if dropout else {}
-
-            def loss_fn(p):
-                out = self.model.apply({"params": p}, batch, deterministic=not dropout, rngs=rngs, pack=pack)
-                return self._loss(out, batch, self.multi_agent)[0]
-
-            loss, grads = jax.value_and_grad(loss_fn)(params)
-            updates, opt_state = self.tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state, i + 1), loss
-
-        self._steps[key] = jax.jit(step, donate_argnums=0, static_argnums=2)
+            model = self.model if dropout else ADAPT(dataclasses.replace(self.config, dropout=0.0))
+            mesh = self.mesh if devices > 1 else None
+            self._steps[key] = make_train_step(model, self.tx, lambda _: self.lr, self.multi_agent, mesh,
+                                               microbatches=micro).fn
         return self._steps[key]
 
+    def _forward(self, batch_size: int):
+        devices, micro = self.layout(batch_size)
+        if (devices, micro) not in self._forwards:
+            jax = self.jax
+            from adapt_jax.train import merge_microbatches, split_microbatches
+
+            def forward(params, batch, pack):
+                apply = lambda b: self.model.apply({"params": params}, b, deterministic=True, pack=pack)  # noqa: E731
+                if micro == 1:
+                    return apply(batch)
+                return merge_microbatches(jax.lax.map(apply, split_microbatches(batch, micro)))
+
+            repl, data = self._sharding(devices)
+            shard = {} if repl is None else dict(in_shardings=(repl, data))
+            self._forwards[(devices, micro)] = jax.jit(forward, static_argnums=2, **shard)
+        return self._forwards[(devices, micro)]
+
     def put(self, batch: Batch) -> Batch:
-        return self.jax.device_put(batch)
+        data = self._sharding(self.layout(batch.shape["B"])[0])[1]
+        return self.jax.device_put(batch, data) if data is not None else self.jax.device_put(batch)
 
     def compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
         """AOT-compiles `fn` for `args` (static ones included; the compiled call takes only
@@ -416,27 +450,38 @@ class JaxSystem:
         t2 = time.perf_counter()
         return compiled, dict(trace_lower_s=t1 - t0, compile_s=t2 - t1, flops=_flops(compiled), **_memory(compiled))
 
-    def fresh_state(self):
+    def fresh_state(self, batch_size: int):
         import jax.numpy as jnp
 
+        from adapt_jax.train import TrainState
+
         params = self.jax.tree_util.tree_map(jnp.array, self.params)  # copies: the state is donated
-        return (params, self.tx.init(params), jnp.int32(0))
+        state = TrainState(step=jnp.int32(0), params=params, opt_state=self.tx.init(params),
+                           rng=self.jax.random.PRNGKey(0))
+        repl = self._sharding(self.layout(batch_size)[0])[0]
+        return state if repl is None else self.jax.device_put(state, repl)
 
     def stepper(self, batches: Sequence[Batch], *, dropout: bool = True, pack_vectors: bool = True
                 ) -> tuple[Callable[[], Any], dict[str, float]]:
         """A no-argument call running one train step (cycling over `batches`), compiled now
         for one vector-packing budget that holds all of them."""
-        state = self.fresh_state()
+        B = batches[0].shape["B"]
+        state = self.fresh_state(B)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # donation notes on backends that ignore it
-            compiled, info = self.compile(self.make_step(dropout), state, batches[0],
+            compiled, info = self.compile(self.make_step(B, dropout), state, batches[0],
                                           self.pack_for(batches, pack_vectors))
+        devices, micro = self.layout(B)
+        # XLA's cost analysis is per device and counts a loop body once: the step's work is
+        # devices x M times it (the Adam update outside the loop, < 0.1 % of a step, is then
+        # counted that many times too).
+        info.update(devices=devices, microbatches=micro, flops=info["flops"] * micro * devices)
         box = [state, 0]
 
         def one():
-            box[0], loss = compiled(box[0], batches[box[1] % len(batches)])
+            box[0], metrics = compiled(box[0], batches[box[1] % len(batches)])
             box[1] += 1
-            return loss.block_until_ready()
+            return metrics["loss"].block_until_ready()
 
         one.compiled = compiled  # type: ignore[attr-defined]
         return one, info
@@ -444,20 +489,29 @@ class JaxSystem:
     def train_call(self, batches: Sequence[Batch]) -> tuple[Callable[[], Any], dict[str, float]]:
         return self.stepper(batches)
 
-    def _forward_compiled(self, batch: Batch) -> tuple[Any, dict[str, float]]:
+    def _params_for(self, batch_size: int):
+        repl = self._sharding(self.layout(batch_size)[0])[0]
+        return self.params if repl is None else self.jax.device_put(self.params, repl)
+
+    def _forward_compiled(self, batch: Batch) -> tuple[Any, Any, dict[str, float]]:
+        B = batch.shape["B"]
         pack = self.pack_for([batch])
         key = (tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch)), pack)
         if key not in self._compiled:  # once per shape and packing budget
-            self._compiled[key] = self.compile(self._forward, self.params, batch, pack)
+            params = self._params_for(B)
+            compiled, info = self.compile(self._forward(B), params, batch, pack)
+            devices, micro = self.layout(B)
+            self._compiled[key] = (compiled, params, dict(info, devices=devices, microbatches=micro))
         return self._compiled[key]
 
     def predictor(self, batch: Batch) -> tuple[Callable[[], Any], dict[str, float]]:
         """A no-argument call running one forward pass on `batch`."""
-        compiled, info = self._forward_compiled(batch)
-        return (lambda: compiled(self.params, batch).trajectories.block_until_ready()), info
+        compiled, params, info = self._forward_compiled(batch)
+        return (lambda: compiled(params, batch).trajectories.block_until_ready()), info
 
     def losses(self, batch: Batch) -> tuple[float, np.ndarray]:
-        out = self._forward_compiled(batch)[0](self.params, batch)
+        compiled, params, _ = self._forward_compiled(batch)
+        out = compiled(params, batch)
         return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
 
 
@@ -618,25 +672,26 @@ class Plan:
     predict_repeats: int = 3
     latency_repeats: int = 15
     scaling_repeats: int = 7
-    interaction_cases: int = 64
-    interaction_batch: int = 64
+    interaction_cases: int = 16
+    interaction_batch: int = 16
     profile_batch: int = 16
     common_pad: bool = False  # pad every multi-scene batch to one shape (one compile each)
     compiler_options: dict = dataclasses.field(default_factory=dict)
+    jax_microbatch: Optional[int] = 16  # JAX steps: scenes per microbatch (None: whole batches)
 
     @classmethod
     def make(cls, quick: bool, repeats: Optional[int]) -> "Plan":
         if quick:
-            # Batch 1 everywhere and every batch (synthetic and INTERACTION, train and predict)
-            # padded to one shape, so that XLA compiles 1 train step and 1 forward; quick runs
-            # time nothing that matters, so XLA's backend optimizations are also off (half the
-            # compile time).
-            p = cls(train_batches=(1,), predict_batch=1, latency_scene=(8, 30),
+            # Tiny batches (train 4 in 2 microbatches, so that the accumulation and, with 2
+            # devices, the sharding run too; batch 1 elsewhere), every batch padded to one
+            # shape, so that XLA compiles few programs; quick runs time nothing that matters,
+            # so XLA's backend optimizations are also off (half the compile time).
+            p = cls(train_batches=(4,), predict_batch=1, latency_scene=(8, 30),
                     scaling_agents=(8,), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
                     distinct_batches=1, train_repeats=2, train_warmup=1, predict_repeats=2,
                     latency_repeats=3, scaling_repeats=2, interaction_cases=6, interaction_batch=1,
                     profile_batch=1, common_pad=True,
-                    compiler_options={"xla_backend_optimization_level": 0})
+                    compiler_options={"xla_backend_optimization_level": 0}, jax_microbatch=2)
         else:
             p = cls()
         if repeats is not None:
@@ -727,9 +782,17 @@ class Runner:
         out: dict[str, Any] = dict(agents=list(p.scaling_agents), lanes=p.scaling_lanes, padded_to=pad)
         for name in self.systems:
             out[name] = dict(scene_centric_s=[], agent_centric_loop_s=[], loop_over_one_pass=[])
-        for n in p.scaling_agents:
-            scene = argoverse_like_scene(rng, n, p.scaling_lanes)
-            batch = make_batch([scene], pad)
+        scenes = [argoverse_like_scene(rng, n, p.scaling_lanes) for n in p.scaling_agents]
+        batches = [make_batch([scene], pad) for scene in scenes]
+        if "jax" in self.systems and len(batches) > 1:
+            # the JAX forwards of every scene size, compiled two at a time before any timing
+            import concurrent.futures
+
+            _log("scaling: jax compiles")
+            jax_system = self.systems["jax"]
+            with concurrent.futures.ThreadPoolExecutor(2) as pool:
+                list(pool.map(lambda b: jax_system._forward_compiled(jax_system.put(b)), batches))
+        for n, scene, batch in zip(p.scaling_agents, scenes, batches):
             calls, _ = self._warm(f"scaling {n} agents",
                                   lambda name, s: s.predictor(self._inputs(name, [scene], batch)), 2)
             one = measure_interleaved(calls, p.scaling_repeats)
@@ -912,9 +975,7 @@ def profile_jax(system: JaxSystem, batch: Batch, repeats: int) -> dict[str, Any]
     """Where the JAX train-step time goes at this batch: a profiler trace of the step broken
     down by module, pass and kind of work; and the step with dense subgraphs (no vector
     packing) and without dropout, timed interleaved with the default step."""
-    import jax
-
-    batch = jax.device_put(batch)
+    batch = system.put(batch)
     res: dict[str, Any] = {}
     _log("profile: train step trace")
     one, info = system.stepper([batch])
@@ -970,6 +1031,9 @@ def table(report: dict[str, Any]) -> str:
         if "jax" in e:
             rows.append([f"  JAX compile b{b} (s)", _fmt(e["jax"]["trace_lower_s"] + e["jax"]["compile_s"]),
                          *[""] * (len(head) - 2)])
+            if "devices" in e["jax"]:
+                rows.append([f"  JAX devices x microbatches b{b}",
+                             f"{e['jax']['devices']} x {e['jax']['microbatches']}", *[""] * (len(head) - 2)])
     pr = report.get("predict", {})
     if "latency" in pr:
         add("predict latency b1 (ms)", pr["latency"], "median_s", "ms", ratios=True)
@@ -1058,6 +1122,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--profile", action="store_true",
                     help="add the JAX profile (trace breakdown, dropout and subgraph variants)")
     ap.add_argument("--torch-threads", type=int, default=2, help="torch.set_num_threads (default 2)")
+    ap.add_argument("--omp-wait-policy", choices=("PASSIVE", "ACTIVE"), default=None,
+                    help="OMP_WAIT_POLICY for torch (default: as in the environment, else torch's "
+                         "own; PASSIVE helps torch only on a machine loaded by other jobs)")
+    ap.add_argument("--cpu-devices", type=int, default=2,
+                    help="JAX CPU devices the JAX steps are sharded over (XLA's "
+                         "--xla_force_host_platform_device_count; default 2: measured fastest on "
+                         "2 cores; set before JAX starts, else the devices it has)")
+    ap.add_argument("--microbatch", type=int, default=None,
+                    help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
+                         "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")
     ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
                     help="adaptive = multi-agent (default), static = single-agent")
     ap.add_argument("--seed", type=int, default=0)
@@ -1088,6 +1162,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     sections = _sections(args)
     plan = Plan.make(args.quick, args.repeats)
+    if args.microbatch is not None:
+        plan.jax_microbatch = args.microbatch or None
     multi = args.head == "adaptive"
     t_start = time.perf_counter()
     load_before = os.getloadavg()
@@ -1095,10 +1171,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.official_repo is not None and not use_torch:
         raise SystemExit("--official-repo needs torch (drop --skip-torch)")
     torch_preloaded = "torch" in sys.modules
-    if use_torch and not torch_preloaded:
-        # Passive OpenMP waiting: with spinning (the default) 2 torch threads on 2 cores
-        # shared with other jobs run several times slower than 1 (measured: NOTES.md).
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if use_torch and not torch_preloaded and args.omp_wait_policy:
+        # Read once, when torch's OpenMP starts. Torch's default (spin, then sleep) is its
+        # fastest on an idle machine; PASSIVE only on cores shared with other jobs (NOTES.md).
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
+    if args.cpu_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        # Read when JAX starts its CPU backend (first device query), so a no-op if the
+        # calling process already has (the in-process CI test): the report records the devices.
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={args.cpu_devices}").strip()
 
     import jax
 
@@ -1111,7 +1192,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     _log(f"sections {sections}, quick={args.quick}")
     variables, sd = initial_weights(multi, args.seed, use_torch)
-    systems: dict[str, Any] = {"jax": JaxSystem(variables, multi, args.lr, plan.compiler_options)}
+    systems: dict[str, Any] = {"jax": JaxSystem(variables, multi, args.lr, plan.compiler_options,
+                                                microbatch=plan.jax_microbatch)}
     if use_torch:
         systems["torch"] = TorchSystem(sd, multi, args.lr)
     if args.official_repo is not None:
@@ -1132,7 +1214,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     report: dict[str, Any] = dict(
         meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
                   versions=_versions(), platform=platform.platform(), cpu_count=os.cpu_count(),
-                  jax_devices=[str(d) for d in jax.devices()],
+                  jax_devices=[str(d) for d in jax.devices()], xla_flags=os.environ.get("XLA_FLAGS"),
                   torch_threads=args.torch_threads if use_torch else None,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),

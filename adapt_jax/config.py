@@ -78,6 +78,7 @@ class TrainConfig:
     time_budget_s: Optional[float] = None  # stop early (checkpoint + final eval) after this
     num_plots: int = 6  # validation scenes plotted at the end
     pack_vectors: bool = True  # subgraphs on real vectors only (same function, faster)
+    microbatch_size: Optional[int] = None  # accumulate each step's gradient over slices of this many scenes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,6 +288,9 @@ def validate_config(cfg: Config) -> Config:
     for key, v in positive.items():
         if v < 1:
             raise ConfigError(f"{key} must be >= 1, got {v}")
+    if t.microbatch_size is not None and (t.microbatch_size < 1 or t.batch_size % t.microbatch_size):
+        raise ConfigError(f"train.microbatch_size must divide train.batch_size={t.batch_size}, "
+                          f"got {t.microbatch_size}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
     if t.eval_every < 0:

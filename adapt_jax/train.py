@@ -8,6 +8,8 @@ Data parallelism: one `Mesh` over every device (axis "data"); each batch is shar
 leading (scene) axis with `NamedSharding(mesh, P("data"))`, parameters and optimizer state
 are replicated, and XLA inserts the gradient all-reduce. The same code runs on 1 and N
 devices; the global batch size must be divisible by the device count.
+With `train.microbatch_size` the step accumulates the gradient over slices of the batch
+(`accumulated_value_and_grad`): the same update, a fraction of the activation memory.
 
 Multi-host: when the usual cluster variables are set (`JAX_COORDINATOR_ADDRESS` with
 `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID`, or a multi-task Slurm / Open MPI job),
@@ -49,7 +51,7 @@ from adapt_jax.config import Config, ConfigError, DataConfig, TrainConfig, confi
 from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedScene
 from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, random_scale
 from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
-from adapt_jax.loss import adapt_loss
+from adapt_jax.loss import adapt_loss, scored_mask
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
 from adapt_jax.model.init import torch_like
 
@@ -186,11 +188,62 @@ def init_state(model: ADAPT, tx: optax.GradientTransformation, seed: int, mesh: 
     return init_fn(jnp.asarray(seed, jnp.uint32))
 
 
+def split_microbatches(batch: Batch, microbatches: int) -> Batch:
+    """(B, ...) leaves -> (M, B/M, ...): scene i·M + j goes to microbatch j, so that under a
+    batch sharded on its leading axis every microbatch is spread evenly over the devices."""
+    def split(x):
+        x = x.reshape(x.shape[0] // microbatches, microbatches, *x.shape[1:])
+        return jnp.swapaxes(x, 0, 1)
+    return jax.tree.map(split, batch)
+
+
+def merge_microbatches(tree: Any) -> Any:
+    """The inverse of `split_microbatches`: (M, B/M, ...) leaves -> (B, ...)."""
+    def merge(x):
+        x = jnp.swapaxes(x, 0, 1)
+        return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+    return jax.tree.map(merge, tree)
+
+
+def accumulated_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng: jax.Array,
+                               microbatches: int = 1):
+    """`jax.value_and_grad(loss_fn, has_aux=True)` of a weighted-mean loss over the batch,
+    computed on M microbatches one after another (a `lax.scan`; activations for one
+    microbatch at a time).
+
+    loss_fn(params, batch, rng) -> (loss, (terms, weight)): loss and terms are means over
+    the batch weighted by per-scene counts whose sum is `weight`. Then the batch's loss is
+    Σ_j w_j loss_j / Σ_j w_j over microbatches j, and so are its terms and gradient; M = 1
+    is the plain call with `rng` as given, M > 1 gives microbatch j the key fold_in(rng, j).
+    -> ((loss, terms), grads)."""
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    if microbatches == 1:
+        (loss, (terms, _)), grads = grad_fn(params, batch, rng)
+        return (loss, terms), grads
+
+    def body(acc, xs):
+        mb, j = xs
+        (loss, (terms, w)), grads = grad_fn(params, mb, jax.random.fold_in(rng, j))
+        return jax.tree.map(lambda a, g: a + w * g, acc, grads), (w, loss, terms)
+
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    grads, (w, loss, terms) = jax.lax.scan(body, zeros, (split_microbatches(batch, microbatches),
+                                                         jnp.arange(microbatches)))
+    total = w.sum()
+    inv = jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
+    loss, terms = jax.tree.map(lambda x: (w * x).sum() * inv, (loss, terms))
+    return (loss, terms), jax.tree.map(lambda g: g * inv, grads)
+
+
 def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: optax.Schedule,
-                    multi_agent: bool, mesh: Optional[Mesh] = None, pack_vectors: bool = True) -> PackedStep:
+                    multi_agent: bool, mesh: Optional[Mesh] = None, pack_vectors: bool = True,
+                    microbatches: int = 1) -> PackedStep:
     """The jitted `train_step(state, batch) -> (state, metrics)`; the input state is donated.
     With `pack_vectors` the subgraphs run on the batch's real vectors only (one compilation
     per distinct `PackBudget`; pass `pack=step.pack_for(host_batch)` to skip reading it back).
+    With `microbatches` M > 1 the gradient of the batch is accumulated over M slices of it
+    (`accumulated_value_and_grad`): the same loss and gradient up to float rounding, with
+    a fraction of the activation memory (faster on a CPU, where big temporaries are slow).
 
     metrics: loss, loss_reg, loss_cls, loss_end, grad_norm, lr (of this step) and finite.
     When the loss or the gradient norm is not finite the returned state is the input state
@@ -199,11 +252,12 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
     def train_step(state: TrainState, batch: Batch, pack: Optional[PackBudget]):
         rng = jax.random.fold_in(state.rng, state.step)
 
-        def loss_fn(params):
+        def loss_fn(params, batch, rng):
             out = model.apply({"params": params}, batch, deterministic=False, rngs={"dropout": rng}, pack=pack)
-            return adapt_loss(out, batch, multi_agent)
+            loss, terms = adapt_loss(out, batch, multi_agent)
+            return loss, (terms, scored_mask(batch, multi_agent).sum().astype(jnp.float32))
 
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        (loss, terms), grads = accumulated_value_and_grad(loss_fn, state.params, batch, rng, microbatches)
         grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -216,11 +270,12 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
         return new, metrics
 
     if mesh is None:
-        return PackedStep(jax.jit(train_step, donate_argnums=0, static_argnums=2), 1, pack_vectors)
+        return PackedStep(jax.jit(train_step, donate_argnums=0, static_argnums=2), 1, pack_vectors,
+                          microbatches)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     fn = jax.jit(train_step, donate_argnums=0, static_argnums=2, in_shardings=(repl, data),
                  out_shardings=(repl, repl))
-    return PackedStep(fn, mesh.devices.size, pack_vectors)
+    return PackedStep(fn, mesh.devices.size, pack_vectors, microbatches)
 
 
 class Steps(NamedTuple):
@@ -239,14 +294,18 @@ def compiled_steps(model_cfg, tc: TrainConfig, mesh: Optional[Mesh]) -> Steps:
     pass `_step_key(tc)`."""
     model = ADAPT(model_cfg)
     tx, schedule = make_optimizer(tc)
-    return Steps(model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh, tc.pack_vectors),
+    microbatches = tc.batch_size // (tc.microbatch_size or tc.batch_size)
+    return Steps(model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh, tc.pack_vectors,
+                                            microbatches),
                  make_eval_step(model, tc.multi_agent, mesh, tc.pack_vectors), make_init(model, tx, mesh))
 
 
 def _step_key(tc: TrainConfig) -> TrainConfig:
     """`tc` with the fields that do not change the compiled steps set to defaults."""
     return TrainConfig(learning_rate=tc.learning_rate, num_steps=tc.num_steps, milestones=tc.milestones,
-                       gamma=tc.gamma, multi_agent=tc.multi_agent, pack_vectors=tc.pack_vectors)
+                       gamma=tc.gamma, multi_agent=tc.multi_agent, pack_vectors=tc.pack_vectors,
+                       microbatch_size=tc.microbatch_size,
+                       batch_size=tc.batch_size if tc.microbatch_size else TrainConfig.batch_size)
 
 
 # --------------------------------------------------------------------------- data
@@ -459,6 +518,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = make_mesh()
     check_batch_size(tc.batch_size, mesh)
+    if tc.microbatch_size:
+        check_batch_size(tc.microbatch_size, mesh, "train.microbatch_size")
 
     ckpt = Checkpointer(workdir, keep_last=tc.keep_last)
     resuming = ckpt.latest_step() is not None

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ import pytest
 from adapt_jax import benchmark as bm
 
 OFFICIAL = os.environ.get("ADAPT_OFFICIAL_REPO")
+REPO = Path(__file__).resolve().parents[1]
 TIMING_KEYS = ("median_s", "min_s", "max_s")
 
 
@@ -73,8 +76,16 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
     argv = ["--quick", "--out", str(out), "--plot", str(plot)]
     if OFFICIAL:
         argv += ["--official-repo", OFFICIAL]
-    assert bm.main(argv) == 0
+    # a fresh process, so that the benchmark starts JAX with its 2 CPU devices
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "benchmark.py"), *argv], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| measurement" in proc.stdout
     r = json.loads(out.read_text())
+    assert len(r["meta"]["jax_devices"]) == 2
+    e = r["train"][0]["jax"]  # batch 4: 2 scenes per device, 2 microbatches of 1 per device
+    assert (e["devices"], e["microbatches"]) == (2, 2)
     systems = ["jax", "torch"] + (["official"] if OFFICIAL else [])
     assert r["systems"] == systems
     for key in ("meta", "workload", "consistency", "matmul", "train", "host", "predict", "scaling",

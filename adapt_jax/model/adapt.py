@@ -60,9 +60,11 @@ class PackBudget(NamedTuple):
     lanes: Pack
 
     @classmethod
-    def of(cls, batch: Batch, groups: int = 1) -> "PackBudget":
-        """From a host (numpy) batch; `groups` = the number of devices the batch is split on."""
-        return cls(pack_budget(batch.agent_vector_mask, groups), pack_budget(batch.lane_vector_mask, groups))
+    def of(cls, batch: Batch, groups: int = 1, microbatches: int = 1) -> "PackBudget":
+        """From a host (numpy) batch; `groups` = the number of devices the batch is split on,
+        `microbatches` = the number of slices a train step accumulates gradients over."""
+        return cls(pack_budget(batch.agent_vector_mask, groups, microbatches),
+                   pack_budget(batch.lane_vector_mask, groups, microbatches))
 
 
 _AUTO = object()
@@ -71,21 +73,22 @@ _AUTO = object()
 class PackedStep:
     """A jitted `fn(*args, pack)` (pack static, last) called as `step(*args)`: the pack is
     computed from the last argument (the batch; host numpy preferred) unless given with
-    `pack=`. `groups`: the devices the batch is sharded on; `enabled=False` runs dense.
+    `pack=`. `groups`: the devices the batch is sharded on; `microbatches`: the slices the
+    step runs the model on one after another; `enabled=False` runs dense.
 
     Each distinct pack is a compilation, so per padded batch shape the budget only grows: it
     is the elementwise max of this batch's need and every earlier one's (a high-water mark,
     saved with training checkpoints through `floor` / `set_floor` so that a resumed run uses
     the budgets the uninterrupted one would)."""
 
-    def __init__(self, fn: Callable, groups: int = 1, enabled: bool = True):
-        self.fn, self.groups, self.enabled = fn, groups, enabled
+    def __init__(self, fn: Callable, groups: int = 1, enabled: bool = True, microbatches: int = 1):
+        self.fn, self.groups, self.enabled, self.microbatches = fn, groups, enabled, microbatches
         self._floor: dict[tuple, PackBudget] = {}
 
     def pack_for(self, batch: Batch) -> Optional[PackBudget]:
         if not self.enabled:
             return None
-        need = PackBudget.of(batch, self.groups)
+        need = PackBudget.of(batch, self.groups, self.microbatches)
         key = tuple(batch.agent_vector_mask.shape) + tuple(batch.lane_vector_mask.shape)
         old = self._floor.get(key)
         if old is not None:

@@ -46,14 +46,18 @@ def round_up_budget(n: int, minimum: int = 64) -> int:
     return int(math.ceil(n / 2**k) * 2**k)
 
 
-def pack_budget(vector_mask: np.ndarray, groups: int = 1) -> Pack:
+def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1) -> Pack:
     """(G, n) for a host mask (B, P, V): n = the largest group's real-vector count, rounded
-    up with `round_up_budget` (never above the group's dense size P·V·B/G)."""
+    up with `round_up_budget` (never above the group's dense size P·V·B/G). With
+    `microbatches` M the model sees M microbatches of B/M scenes (scene i·M + j in microbatch
+    j, see train.split_microbatches), each split into G groups: n holds every one."""
     m = np.asarray(vector_mask)
     B = m.shape[0]
-    if B % groups:
-        raise ValueError(f"batch of {B} scenes is not divisible into {groups} groups")
-    per_group = m.reshape(groups, -1)
+    if B % (groups * microbatches):
+        raise ValueError(f"batch of {B} scenes is not divisible into {microbatches} microbatches "
+                         f"of {groups} groups")
+    m = np.swapaxes(m.reshape(B // microbatches, microbatches, *m.shape[1:]), 0, 1)
+    per_group = m.reshape(groups * microbatches, -1)
     n = int(per_group.sum(axis=1).max())
     return groups, min(round_up_budget(n), per_group.shape[1])
 
