@@ -215,3 +215,14 @@ def test_long_horizon_vehicles_reach_route_ends():
         assert (d < 1.5).mean() > 0.95
     left = np.concatenate([s.valid[:, 0] & ~s.valid[:, -1] for s in sc])
     assert left.any()  # some vehicles drove off the map
+
+
+def test_an_option_of_another_reader_is_refused_by_name():
+    from adapt_jax import data
+
+    with pytest.raises(ValueError, match=r"data format 'synthetic' has no load option\(s\) map_path, "
+                                         r"stride; its options: num_scenes, seed"):
+        data.load("synthetic", None, stride=2, map_path="x", num_scenes=1)
+    with pytest.raises(ValueError, match=r"data format 'interaction' has no load option\(s\) max_agents"):
+        data.load("interaction", "unused", max_agents=4)
+    assert len(list(data.load("synthetic", None, num_scenes=2))) == 2

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any, Iterator, Optional
 
 from adapt_jax.data.batching import (
@@ -39,6 +40,13 @@ def load(format: str, path: Optional[Any] = None, **options: Any) -> Iterator[Sc
     if format not in FORMATS:
         raise ValueError(f"unknown data format {format!r}; valid formats: {', '.join(sorted(FORMATS))}")
     module = importlib.import_module(f"{__name__}.{FORMATS[format]}")
+    params = inspect.signature(module.load).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        valid = [n for n, p in list(params.items())[1:] if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        unknown = sorted(set(options) - set(valid))
+        if unknown:
+            raise ValueError(f"data format {format!r} has no load option(s) {', '.join(unknown)}; "
+                             f"its options: {', '.join(valid)}")
     return module.load(path, **options)
 
 
