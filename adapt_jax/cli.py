@@ -18,6 +18,7 @@ import argparse
 import gc
 import json
 import logging
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -354,7 +355,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             raise
         # training saves a checkpoint first and says where (see adapt_jax.train.train)
         print(f"{PROG}: {str(e).strip() or 'interrupted'}", file=sys.stderr)
-        code = 130
+        code = 128 + int(getattr(e, "signum", signal.SIGINT))  # 130 for Ctrl-C, 143 for SIGTERM
     except SystemExit:
         raise
     except BaseException as e:  # one clear line unless --debug

@@ -62,6 +62,14 @@ RESUMABLE_KEYS = {"train.num_steps", "train.log_every", "train.eval_every", "tra
                   "train.num_plots", "data.prefetch", "data.cache_dir"}
 
 
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by a signal (`signum`) after checkpointing the step it was in."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.signum = signum
+
+
 class NonFiniteError(RuntimeError):
     """The loss or the gradient norm became NaN/inf; the bad state was not saved."""
 
@@ -577,21 +585,30 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
 
     bar = tqdm(total=tc.num_steps, initial=step, unit="step", desc="train", disable=not (progress and primary),
                dynamic_ncols=True)
-    # Ctrl-C (SIGINT) in the loop: the step under way is finished and checkpointed, then
-    # KeyboardInterrupt is raised; a second Ctrl-C stops at once. (Main thread only.)
+    # Ctrl-C (SIGINT) or SIGTERM (what schedulers send) in the loop: the step under way is
+    # finished and checkpointed, then `Interrupted` is raised; a second signal stops at once.
+    # (Main thread only.)
     interrupted: list[int] = []
 
-    def on_sigint(signum, frame):
+    def on_signal(signum, frame):
         if interrupted:
             raise KeyboardInterrupt
         interrupted.append(signum)
-        print("\ninterrupted: finishing this step and saving a checkpoint (Ctrl-C again to stop at once)",
+        what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        print(f"\ninterrupted: finishing this step and saving a checkpoint ({what} again to stop at once)",
               file=sys.stderr, flush=True)
 
-    previous_sigint = None  # the handler to put back, while ours is installed
+    previous: dict[int, Any] = {}  # the handlers to put back, while ours are installed
+
+    def restore_handlers() -> None:
+        while previous:
+            signum, handler = previous.popitem()
+            signal.signal(signum, handler)
+
     if threading.current_thread() is threading.main_thread():
-        previous_sigint = signal.signal(signal.SIGINT, on_sigint)
-        previous_sigint = signal.SIG_DFL if previous_sigint is None else previous_sigint
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            handler = signal.signal(signum, on_signal)
+            previous[signum] = signal.SIG_DFL if handler is None else handler
     try:
         while step < tc.num_steps:
             host_batch = next(it)
@@ -628,8 +645,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 if ckpt.latest_step() != step:
                     ckpt.save(state, meta())
                 ckpt.wait()
-                raise KeyboardInterrupt(f"interrupted at step {step}; saved checkpoint {ckpt.latest_path()}; "
-                                        f"run the same command again to resume")
+                raise Interrupted(interrupted[0], f"interrupted at step {step}; saved checkpoint "
+                                  f"{ckpt.latest_path()}; run the same command again to resume")
             if stop_after is not None and step >= stop_after:
                 ckpt.wait()
                 return {"stopped_at": step}
@@ -637,9 +654,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 bar.write(f"time budget of {tc.time_budget_s:.0f} s reached at step {step}")
                 break
         bar.close()
-        if previous_sigint is not None:  # Ctrl-C from here on: a plain KeyboardInterrupt
-            signal.signal(signal.SIGINT, previous_sigint)
-            previous_sigint = None
+        restore_handlers()  # a signal from here on acts as without training
         if int(ckpt.latest_step() or -1) != step:  # e.g. a resumed run that was already done
             ckpt.save(state, meta())
         res = run_eval(None, num_examples=tc.num_plots)
@@ -653,8 +668,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
         return summary
     finally:
-        if previous_sigint is not None:
-            signal.signal(signal.SIGINT, previous_sigint)
+        restore_handlers()
         bar.close()
         it.close()
         ckpt.close()

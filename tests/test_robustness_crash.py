@@ -1,6 +1,6 @@
 """Crashes: real `adapt-jax train` runs in subprocesses, killed with SIGKILL in a training
-step and again while a checkpoint is being written, interrupted with SIGINT (Ctrl-C), and
-restarted. The run must resume from the last complete checkpoint, redo exactly the steps
+step and again while a checkpoint is being written, interrupted with SIGTERM and with
+SIGINT (Ctrl-C), and restarted. The run must resume from the last complete checkpoint, redo exactly the steps
 after it with the same batches, and end with the parameters of an uninterrupted run.
 
 The kills come from a small driver (written to tmp_path) that wraps the jitted train step
@@ -25,7 +25,7 @@ import pytest
 
 from adapt_jax.checkpoint import restore_for_inference
 
-pytestmark = pytest.mark.slow  # six training processes (1-2 min); still run in CI
+pytestmark = pytest.mark.slow  # seven training processes (1-2 min); still run in CI
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -57,6 +57,7 @@ DRIVER = textwrap.dedent('''
     KILL_IN_STEP = int(os.environ.get("ROBUST_KILL_IN_STEP", 0))
     KILL_IN_SAVE = int(os.environ.get("ROBUST_KILL_IN_SAVE", 0))
     SIGINT_IN_STEP = int(os.environ.get("ROBUST_SIGINT_IN_STEP", 0))
+    SIGTERM_IN_STEP = int(os.environ.get("ROBUST_SIGTERM_IN_STEP", 0))
 
 
     def trace(*record):
@@ -87,6 +88,9 @@ DRIVER = textwrap.dedent('''
             if step == SIGINT_IN_STEP:  # what Ctrl-C delivers, from inside step k
                 trace("sigint in step", step)
                 os.kill(os.getpid(), signal.SIGINT)
+            if step == SIGTERM_IN_STEP:  # what a scheduler (Slurm, Kubernetes) sends
+                trace("sigterm in step", step)
+                os.kill(os.getpid(), signal.SIGTERM)
             return out
 
 
@@ -210,7 +214,7 @@ def runner(tmp_path_factory):
     return Runner(tmp_path_factory.mktemp("crash"))
 
 
-def test_sigkill_in_a_step_and_in_a_checkpoint_write_then_sigint_resume_exactly(runner):
+def test_sigkill_in_a_step_and_in_a_checkpoint_write_then_sigterm_and_sigint_resume_exactly(runner):
     tmp_path = runner.tmp
 
     # the uninterrupted run: the truth for every step's batch and the final parameters
@@ -254,26 +258,29 @@ def test_sigkill_in_a_step_and_in_a_checkpoint_write_then_sigint_resume_exactly(
     assert_same_params(variables["params"], params_at(ref_dir, 3))
     started_after(3, rec)
 
-    # 3. restart; Ctrl-C (SIGINT) in step 5: a checkpoint of step 5 is saved, a clean exit
-    proc, rec = runner.run(wd, sigint_in_step=5)
-    assert proc.returncode == 130, proc.stderr[-3000:]
-    err = proc.stderr.strip().splitlines()
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert err[-1] == (f"adapt-jax: interrupted at step 5; saved checkpoint {wd.absolute() / 'checkpoints' / '5'}; "
-                       "run the same command again to resume"), err[-3:]
-    assert disk_steps(wd) == [3, 5] and temporary_folders(wd) == [], "the temporary folder was cleaned up"
-    assert not (wd / "eval.json").exists() and steps_of(rec)[-1][0] == 5
-    started_after(3, rec)
+    # 3. restart; SIGTERM in step 5, then (4.) Ctrl-C (SIGINT) in step 7: each time a
+    #    checkpoint of that step is saved and the process exits cleanly, 128 + the signal
+    for step, hook, code, after, on_disk in ((5, "sigterm_in_step", 143, 3, [3, 5]),
+                                            (7, "sigint_in_step", 130, 5, [3, 5, 6, 7])):
+        proc, rec = runner.run(wd, **{hook: step})
+        assert proc.returncode == code, proc.stderr[-3000:]
+        err = proc.stderr.strip().splitlines()
+        assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+        assert err[-1] == (f"adapt-jax: interrupted at step {step}; saved checkpoint "
+                           f"{wd.absolute() / 'checkpoints' / str(step)}; run the same command again to resume"), err[-3:]
+        assert disk_steps(wd) == on_disk and temporary_folders(wd) == [], "the temporary folder was cleaned up"
+        assert not (wd / "eval.json").exists() and steps_of(rec)[-1][0] == step
+        started_after(after, rec)
 
-    # 4. restart and finish
+    # 5. restart and finish
     proc, rec = runner.run(wd)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    started_after(5, rec)
-    assert disk_steps(wd) == [3, 5, 6, 8]
+    started_after(7, rec)
+    assert disk_steps(wd) == [3, 5, 6, 7, 8]
 
     # each run redid only the steps after its checkpoint (no step ran twice within a run,
     # none was skipped), the last one reached step 8 ...
-    assert [start for start, _ in resumes] == [0, 3, 3, 5] and resumes[-1][1][-1][0] == 8
+    assert [start for start, _ in resumes] == [0, 3, 3, 5, 7] and resumes[-1][1][-1][0] == 8
     # ... and ended where the uninterrupted run did
     for step in (6, 8):
         assert_same_params(params_at(wd, step), params_at(ref_dir, step))
