@@ -15,7 +15,7 @@ from adapt_jax import train as T
 from adapt_jax.config import ConfigError, validate_config as validate
 from adapt_jax.loss import adapt_loss, scored_mask
 from adapt_jax.model import ADAPT, PackBudget
-from adapt_jax.model.adapt import ModelConfig
+from adapt_jax.model.adapt import ModelConfig, PackedStep
 from adapt_jax.model.subgraph import pack_budget
 from scenes import random_batch
 from test_train import _batches, tiny_config
@@ -106,6 +106,13 @@ def test_pack_budget_holds_every_microbatch_of_every_group():
         pack_budget(mask, groups=2, microbatches=3)
 
 
+def test_packed_step_sizes_its_budget_for_one_microbatch(setup):
+    batch = setup[2]
+    step = PackedStep(lambda *args: None, groups=1, microbatches=4)
+    assert step.pack_for(batch) == PackBudget.of(batch, 1, 4) != PackBudget.of(batch)
+    assert step.pack_for(batch).lanes[1] < PackBudget.of(batch).lanes[1]
+
+
 def test_microbatch_size_must_divide_the_batch():
     cfg = tiny_config(batch_size=8, microbatch_size=3)
     with pytest.raises(ConfigError, match="microbatch_size must divide train.batch_size=8"):
@@ -120,9 +127,6 @@ def test_train_step_accumulates_over_the_configured_microbatches():
     mesh = T.make_mesh()
     steps = T.compiled_steps(cfg.model, T._step_key(cfg.train), mesh)
     assert steps.train_step.microbatches == 2
-    # the packing budget holds each microbatch, not the whole batch
-    whole, = PackBudget.of(batch).lanes[1:]
-    assert steps.train_step.pack_for(batch).lanes[1] <= whole
     state = T.init_state(steps.model, steps.tx, 0, mesh, steps.init)
     state, m = steps.train_step(state, T.batch_putter(mesh)(batch))
     m = jax.device_get(m)
