@@ -1175,13 +1175,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         # Read once, when torch's OpenMP starts. Torch's default (spin, then sleep) is its
         # fastest on an idle machine; PASSIVE only on cores shared with other jobs (NOTES.md).
         os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
-    if args.cpu_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        # Read when JAX starts its CPU backend (first device query), so a no-op if the
-        # calling process already has (the in-process CI test): the report records the devices.
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   f" --xla_force_host_platform_device_count={args.cpu_devices}").strip()
+    xla_flags = os.environ.get("XLA_FLAGS")
+    if args.cpu_devices > 1 and "xla_force_host_platform_device_count" not in (xla_flags or ""):
+        # Read when JAX starts its CPU backend (the first device query below), so a no-op if
+        # the calling process already has: the report records the devices.
+        os.environ["XLA_FLAGS"] = (f"{xla_flags or ''} "
+                                   f"--xla_force_host_platform_device_count={args.cpu_devices}").strip()
 
     import jax
+
+    jax_devices, used_xla_flags = [str(d) for d in jax.devices()], os.environ.get("XLA_FLAGS")
+    if xla_flags is None:  # the caller's environment as it was (for its later subprocesses)
+        os.environ.pop("XLA_FLAGS", None)
+    else:
+        os.environ["XLA_FLAGS"] = xla_flags
 
     if use_torch:
         try:
@@ -1214,7 +1221,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     report: dict[str, Any] = dict(
         meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
                   versions=_versions(), platform=platform.platform(), cpu_count=os.cpu_count(),
-                  jax_devices=[str(d) for d in jax.devices()], xla_flags=os.environ.get("XLA_FLAGS"),
+                  jax_devices=jax_devices, xla_flags=used_xla_flags,
                   torch_threads=args.torch_threads if use_torch else None,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),
