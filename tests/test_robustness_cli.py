@@ -4,6 +4,7 @@ non-zero with one clear line on stderr (no traceback unless --debug)."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -252,7 +253,8 @@ def test_the_installed_command_exits_1_with_one_line_and_a_traceback_with_debug(
     assert proc.stderr.strip().splitlines()[-1].startswith("adapt_jax.cli.CLIError: ")
 
 
-AV1_CSV = (Path(__file__).resolve().parents[2] / "shared" / "data" / "argoverse1" / "forecasting" / "1.csv")
+AV1_CSV = (Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"))
+           / "argoverse1" / "forecasting" / "1.csv")
 
 
 @pytest.mark.skipif(not AV1_CSV.exists(), reason=f"{AV1_CSV} not found")
