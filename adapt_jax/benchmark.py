@@ -1232,35 +1232,52 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         workload=workload_stats(all_scenes, pad),
     )
     runner = Runner(plan, systems, args.seed, float("nan"))
+    walls: dict[str, float] = {}  # seconds per section, to see where the run's time goes
+    report["section_wall_s"] = walls
+    t_sec = t_start
+
+    def lap(name: str) -> None:
+        nonlocal t_sec
+        now = time.perf_counter()
+        walls[name] = now - t_sec
+        t_sec = now
+
+    lap("setup (imports, weights, scenes)")
     # On the throughput batch, whose forward the predict section compiles anyway.
     report["consistency"] = consistency(systems, predict_scenes, pad)
     _log(f"consistency {report['consistency']}")
     report["matmul"] = matmul_rate()
     runner.matmul_gflops = report["matmul"]["gflops"]
+    lap("consistency + matmul rate")
 
     if "train" in sections:
         report["train"] = [runner.train(train_sets[b], pad) for b in plan.train_batches]
         b0 = plan.train_batches[0]
         report["host"] = host_costs(systems["jax"], train_sets[b0][0], pad, systems.get("torch"),
                                     systems.get("official"))
+        lap("train")
     if "predict" in sections:
         lat_scene = argoverse_like_scene(np.random.default_rng(args.seed + 1), *plan.latency_scene)
         report["predict"] = dict(
             latency=runner.predict([lat_scene], pad if plan.common_pad else None, plan.latency_repeats, 3,
                                    f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes"),
             throughput=runner.predict(predict_scenes, pad, plan.predict_repeats, 1, f"b{plan.predict_batch}"))
+        lap("predict")
     if "scaling" in sections:
         report["scaling"] = runner.scaling(pad if plan.common_pad else None)
         plot_path = args.plot or args.out.with_name("scaling.png")
         plot_scaling(report["scaling"], plot_path)
         report["scaling"]["plot"] = str(plot_path)
+        lap("scaling")
     if "interaction" in sections:
         report["interaction"] = _interaction(runner, plan, inter_cases, pad if plan.common_pad else None)
+        lap("interaction")
     if "profile" in sections:
         pb = plan.profile_batch
         scenes = argoverse_like_scenes(np.random.default_rng(args.seed + 2), pb, plan.agents, plan.lanes)
         report["profile"] = profile_jax(systems["jax"], make_batch(scenes, pad), max(2, plan.train_repeats))
         report["profile"]["batch_size"] = pb
+        lap("profile")
 
     report["memory"] = dict(process_maxrss_mb=_maxrss_mb())
     report["meta"]["loadavg_before"] = list(load_before)
@@ -1269,7 +1286,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1, default=float) + "\n")
     print(table(report))
-    print(f"\nwrote {args.out} ({report['total_wall_s']:.0f} s)")
+    print("\nwall time per section: " + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items()))
+    print(f"wrote {args.out} ({report['total_wall_s']:.0f} s)")
     return 0
 
 

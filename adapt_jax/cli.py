@@ -175,10 +175,13 @@ def cmd_train(args) -> int:
         raise CLIError(f"{cfg_path}: config() failed: {type(e).__name__}: {e}") from e
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg_path.stem
     summary = train(cfg, workdir, progress=not args.no_progress)
+    import jax
+
     from adapt_jax.evaluate import format_table
 
-    print(format_table(summary))
-    print(f"wrote {workdir / 'eval.json'}, checkpoints in {workdir / 'checkpoints'}, plots in {workdir / 'plots'}")
+    if jax.process_index() == 0:  # one report per multi-host run: process 0 wrote the files
+        print(format_table(summary))
+        print(f"wrote {workdir / 'eval.json'}, checkpoints in {workdir / 'checkpoints'}, plots in {workdir / 'plots'}")
     return 0
 
 

@@ -119,7 +119,8 @@ class MetricSet:
 def make_eval_step(model: ADAPT, multi_agent: bool, mesh: Optional[Mesh] = None,
                    pack_vectors: bool = True) -> PackedStep:
     """Jitted (variables, batch) -> dict(loss, n, trajectories (B, A, K, T, 2), probs (B, A, K)).
-    With a mesh the batch is sharded on its leading axis and the variables replicated.
+    With a mesh the batch is sharded on its leading axis, the variables are replicated and so
+    are the outputs (every process of a multi-host run can read the whole batch's).
     `pack_vectors`: see `adapt_jax.train.make_train_step`."""
 
     def step(variables, batch: Batch, pack: Optional[PackBudget]):
@@ -132,8 +133,8 @@ def make_eval_step(model: ADAPT, multi_agent: bool, mesh: Optional[Mesh] = None,
     if mesh is None:
         return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data)), mesh.devices.size,
-                      pack_vectors)
+    return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data), out_shardings=repl),
+                      mesh.devices.size, pack_vectors)
 
 
 def make_predict_step(model: ADAPT, pack_vectors: bool = True) -> PackedStep:

@@ -15,7 +15,10 @@ Multi-host: when the usual cluster variables are set (`JAX_COORDINATOR_ADDRESS` 
 `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID`, or a multi-task Slurm / Open MPI job),
 `jax.distributed.initialize()` is called first. Every process then builds the same global
 batch order and feeds its own rows (`jax.make_array_from_process_local_data`); only process
-0 writes logs, config and plots (orbax coordinates the checkpoint writes). Not tested here.
+0 writes logs, config and plots (orbax coordinates the checkpoint writes). After each step
+the processes agree on stopping (a signal or the time budget on any one of them), so that
+they all checkpoint the same step and none waits in a collective for one that has left.
+tests/test_multihost.py runs two processes on one machine.
 
 Resume is exact: the dropout key of step s is `fold_in(state.rng, s)`, the data order is a
 function of (seed, epoch, position) and the checkpoint stores the iterator position, so a
@@ -123,6 +126,18 @@ def maybe_initialize_distributed() -> bool:
         if "already" not in str(e).lower():
             raise
     return True
+
+
+def agree_to_stop(signum: int, over_budget: bool) -> tuple[int, bool]:
+    """(the largest signal number any process received, 0 if none; whether any process is
+    over its time budget): the same answer on every process of a multi-host run (a
+    host-side all-gather), the inputs themselves in a single process."""
+    if jax.process_count() == 1:
+        return signum, over_budget
+    from jax.experimental import multihost_utils
+
+    flags = np.asarray(multihost_utils.process_allgather(np.array([signum, int(over_budget)], np.int32)))
+    return int(flags[:, 0].max()), bool(flags[:, 1].any())
 
 
 def make_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
@@ -633,6 +648,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 window = []
             over_budget = (tc.time_budget_s is not None
                            and elapsed0 + time.perf_counter() - t_start >= tc.time_budget_s)
+            signum, over_budget = agree_to_stop(interrupted[0] if interrupted else 0, over_budget)
             if tc.eval_every and step % tc.eval_every == 0 and step < tc.num_steps and not over_budget:
                 res = run_eval(tc.eval_batches)
                 last_val = dict(res.metrics, val_loss=res.loss, cv_minADE_6=res.constant_velocity["minADE_6"],
@@ -641,11 +657,12 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or over_budget:
                 ckpt.save(state, meta())
-            if interrupted:
+            if signum:
                 if ckpt.latest_step() != step:
                     ckpt.save(state, meta())
                 ckpt.wait()
-                raise Interrupted(interrupted[0], f"interrupted at step {step}; saved checkpoint "
+                where = "" if interrupted else f" ({signal.Signals(signum).name} on another process)"
+                raise Interrupted(signum, f"interrupted at step {step}{where}; saved checkpoint "
                                   f"{ckpt.latest_path()}; run the same command again to resume")
             if stop_after is not None and step >= stop_after:
                 ckpt.wait()

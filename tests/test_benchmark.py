@@ -89,8 +89,13 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
     systems = ["jax", "torch"] + (["official"] if OFFICIAL else [])
     assert r["systems"] == systems
     for key in ("meta", "workload", "consistency", "matmul", "train", "host", "predict", "scaling",
-                "interaction", "memory", "total_wall_s"):
+                "interaction", "memory", "total_wall_s", "section_wall_s"):
         assert key in r, key
+    walls = r["section_wall_s"]  # every section ran and was timed; together they are the run
+    assert [k.split(" ")[0] for k in walls] == ["setup", "consistency", "train", "predict", "scaling",
+                                                "interaction"]
+    assert all(map(_positive, walls.values())) and sum(walls.values()) <= r["total_wall_s"]
+    assert "wall time per section: setup" in proc.stdout
     # the same weights and inputs: every system's eval loss agrees
     assert r["consistency"]["max_rel_loss_diff"] < 1e-5
     assert _positive(r["matmul"]["gflops"])
