@@ -889,6 +889,10 @@ def classify_op(op_name: str, instr: str, is_dot: bool = False) -> tuple[str, st
     else of its root."""
     import re
 
+    if instr.startswith(("all-reduce", "all-gather", "reduce-scatter", "collective-permute", "all-to-all")):
+        # one op for many tensors: its op_name lists theirs ("a/norm1/...:b/dot_general"),
+        # so it is charged to no module (most of its time is waiting for the other devices)
+        return "collectives (all devices)", "update", "collective (all-reduce etc.)"
     op = op_name
     module = next((m for m in _MODULES if f"/{m}/" in op or op.endswith(f"/{m}")), None)
     if module == "interaction_module":

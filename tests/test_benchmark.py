@@ -65,6 +65,10 @@ def test_classify_op_reads_module_pass_and_kind():
         ("agent_subgraph", "forward", "matmul")
     assert f("jit(step)/add", "multiply_add_fusion.1") == \
         ("optimizer/other (outside the model)", "update", "other elementwise/reduce")
+    # a gradient all-reduce carries the names of the tensors it sums: charged to no module
+    assert f("jit(train_step)/transpose(jvp(ADAPT))/interaction_module/AA_0/norm1/reduce_sum:"
+             "interaction_module/AA_0/multiheadattention/value/dot_general", "all-reduce.292") == \
+        ("collectives (all devices)", "update", "collective (all-reduce etc.)")
     # a fusion that contains a matmul counts as matmul, whatever its root
     assert f("jit(step)/jvp(ADAPT)/lane_subgraph/layers_0/norm/reduce_sum", "ynn_fusion.3", True)[2] == "matmul"
 
