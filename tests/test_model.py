@@ -21,8 +21,14 @@ FULL = ModelConfig(head="adaptive")
 SMALL = ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive")
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted_init(cfg: ModelConfig):
+    # jitted: op by op, flax's init of the model takes ~25 s here, compiled ~3 s
+    return jax.jit(lambda key, b: ADAPT(cfg).init(key, b))
+
+
 def init(cfg: ModelConfig, batch: Batch, seed: int = 0):
-    return ADAPT(cfg).init(jax.random.PRNGKey(seed), batch)
+    return _jitted_init(cfg)(jax.random.PRNGKey(seed), batch)
 
 
 def as_f64(tree):
@@ -82,17 +88,16 @@ def test_padding_changes_nothing_for_real_entries(seed, dA, dVa, dL, dVl, head):
     padded = pad_batch(b, dA, dVa, dL, dVl)
     A = b.agent_mask.shape[1]
     m = np.asarray(b.agent_mask)
+    v32 = init(cfg, b, seed)
     with jax.enable_x64(True):
-        v = as_f64(init(cfg, b, seed))
+        v = as_f64(v32)
         ref = run(cfg, v, as_f64(b))
         out = run(cfg, v, as_f64(padded))
         for r, o in zip(ref, out):
             np.testing.assert_allclose(np.asarray(o)[:, :A][m], np.asarray(r)[m], atol=1e-6, rtol=0)
-        loss_ref, _ = adapt_loss(ref, as_f64(b), multi_agent=True)
-        loss_pad, _ = adapt_loss(out, as_f64(padded), multi_agent=True)
-        np.testing.assert_allclose(loss_pad, loss_ref, rtol=1e-9)
+        loss = jax.jit(lambda out, b: adapt_loss(out, b, multi_agent=True)[0])
+        np.testing.assert_allclose(loss(out, as_f64(padded)), loss(ref, as_f64(b)), rtol=1e-9)
     # float32 as trained: equal up to rounding (relative 1e-6 of the output's scale)
-    v32 = init(cfg, b, seed)
     ref, out = run(cfg, v32, b), run(cfg, v32, padded)
     for r, o in zip(ref, out):
         r = np.asarray(r)[m]

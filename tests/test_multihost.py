@@ -14,7 +14,7 @@ import pytest
 
 from train_driver import Runner, assert_same_params, disk_steps, params_at, steps_of, train_log
 
-pytestmark = pytest.mark.slow  # three training runs, two of them of two processes (~3 min)
+pytestmark = pytest.mark.slow  # a one-process run and two runs of two processes (~2 min)
 
 
 def test_two_processes_train_like_one_process_with_two_devices_and_stop_together(tmp_path):
@@ -37,9 +37,9 @@ def test_two_processes_train_like_one_process_with_two_devices_and_stop_together
         f"run the same command again to resume")
     assert [s for s, _ in steps_of(r0)] == [s for s, _ in steps_of(r1)] == [1, 2, 3, 4, 5]
     assert disk_steps(wd) == [3, 5]
-    assert_same_params(params_at(wd, 5), _params_after(runner, ref_dir, 5))
 
-    # the same two processes again: they resume from step 5 and finish
+    # the same two processes again: they resume from step 5 and finish (so the parameters
+    # at 6 and 8 below also check what was saved at 5)
     (p0, r0), (p1, r1) = runner.run_processes(wd, [{}, {}])
     assert p0.returncode == 0 and p1.returncode == 0, (p0.stderr[-3000:], p1.stderr[-3000:])
     assert [s for s, _ in steps_of(r0)] == [s for s, _ in steps_of(r1)] == [6, 7, 8]
@@ -54,12 +54,3 @@ def test_two_processes_train_like_one_process_with_two_devices_and_stop_together
     assert json.loads((wd / "eval.json").read_text()) == json.loads((ref_dir / "eval.json").read_text())
     assert train_log(wd) == train_log(ref_dir)
 
-
-def _params_after(runner: Runner, ref_dir, step: int):
-    """The one-process run's parameters after `step` (checkpoints are at 3, 6 and 8 there):
-    a second one-process run that stops after `step` (SIGTERM checkpoints it)."""
-    wd = ref_dir.with_name(f"one_process_to_{step}")
-    proc, _ = runner.run(wd, env=dict(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-                         sigterm_in_step=step)
-    assert proc.returncode == 143, proc.stderr[-3000:]
-    return params_at(wd, step)
