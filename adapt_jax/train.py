@@ -657,6 +657,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or over_budget:
                 ckpt.save(state, meta())
+            if interrupted and jax.process_count() == 1:  # also a signal during that eval or save
+                signum = interrupted[0]
             if signum:
                 if ckpt.latest_step() != step:
                     ckpt.save(state, meta())
