@@ -23,7 +23,7 @@ SMALL = ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="ada
 
 @functools.lru_cache(maxsize=None)
 def _jitted_init(cfg: ModelConfig):
-    # jitted: op by op, flax's init of the model takes ~25 s here, compiled ~3 s
+    # jitted: flax's init of the small model took 24.7 s op by op here, 6.7 s compiled
     return jax.jit(lambda key, b: ADAPT(cfg).init(key, b))
 
 
