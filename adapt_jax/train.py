@@ -7,7 +7,9 @@
 Data parallelism: one `Mesh` over every device (axis "data"); each batch is sharded on its
 leading (scene) axis with `NamedSharding(mesh, P("data"))`, parameters and optimizer state
 are replicated, and XLA inserts the gradient all-reduce. The same code runs on 1 and N
-devices; the global batch size must be divisible by the device count.
+devices; the global batch size must be divisible by the device count. When the devices
+span several processes each one computes its rows' gradient and one flat buffer is
+all-reduced instead (`train.flat_all_reduce`; gloo pays per array).
 With `train.microbatch_size` the step accumulates the gradient over slices of the batch
 (`accumulated_value_and_grad`): a fraction of the activation memory, and without dropout
 the same update up to float rounding (dropout masks are drawn per microbatch, so with
@@ -241,10 +243,20 @@ def accumulated_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng
     Σ_j w_j loss_j / Σ_j w_j over microbatches j, and so are its terms and gradient; M = 1
     is the plain call with `rng` as given, M > 1 gives microbatch j the key fold_in(rng, j).
     -> ((loss, terms), grads)."""
+    if microbatches == 1:
+        (loss, (terms, _)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng)
+        return (loss, terms), grads
+    return _normalized(*weighted_sums(loss_fn, params, batch, rng, microbatches))
+
+
+def weighted_sums(loss_fn: Callable, params: Any, batch: Batch, rng: jax.Array, microbatches: int = 1):
+    """The unnormalized parts of `accumulated_value_and_grad`: (W, (Σ w·loss, Σ w·terms),
+    Σ w·grads) over the M microbatches (weights w, W = Σ w), so that parts computed on
+    different devices can be summed before dividing by the total weight."""
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     if microbatches == 1:
-        (loss, (terms, _)), grads = grad_fn(params, batch, rng)
-        return (loss, terms), grads
+        (loss, (terms, w)), grads = grad_fn(params, batch, rng)
+        return w, jax.tree.map(lambda x: w * x, (loss, terms)), jax.tree.map(lambda g: w * g, grads)
 
     def body(acc, xs):
         mb, j = xs
@@ -254,15 +266,41 @@ def accumulated_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng
     zeros = jax.tree.map(jnp.zeros_like, params)
     grads, (w, loss, terms) = jax.lax.scan(body, zeros, (split_microbatches(batch, microbatches),
                                                          jnp.arange(microbatches)))
-    total = w.sum()
+    return w.sum(), jax.tree.map(lambda x: (w * x).sum(), (loss, terms)), grads
+
+
+def _normalized(total, sums, grads):
     inv = jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
-    loss, terms = jax.tree.map(lambda x: (w * x).sum() * inv, (loss, terms))
-    return (loss, terms), jax.tree.map(lambda g: g * inv, grads)
+    return jax.tree.map(lambda x: x * inv, sums), jax.tree.map(lambda g: g * inv, grads)
+
+
+def sharded_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng: jax.Array, mesh: Mesh,
+                           microbatches: int = 1):
+    """`accumulated_value_and_grad` with the batch split over the devices of `mesh` (axis
+    "data"): each device runs its own rows (its microbatches one after another, the
+    dropout key folded with its index) and the weighted sums of all devices are added in
+    one all-reduce of a single flat buffer. XLA would otherwise all-reduce each of the ~270
+    gradient arrays as one operand of a tuple; with gloo between two processes that took
+    438 ms per step against 13 ms for one buffer (benchmark/NOTES.md). The price is
+    compile time: splitting the buffer back into ~270 arrays doubles the full-size step's
+    XLA compile (13 -> 26 s).
+    `loss_fn(params, local_batch, rng)` sees the device's rows only."""
+    from jax.flatten_util import ravel_pytree
+
+    def local(params, batch, rng):
+        rng = jax.random.fold_in(rng, jax.lax.axis_index("data"))
+        flat, unravel = ravel_pytree(weighted_sums(loss_fn, params, batch, rng, microbatches))
+        return _normalized(*unravel(jax.lax.psum(flat, "data")))
+
+    # check_vma off: the custom VJPs (LayerNorm, ...) do not declare how their cotangents
+    # vary over devices; the psum above makes every output the same on all of them.
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(), P("data"), P()), out_specs=P(),
+                         check_vma=False)(params, batch, rng)
 
 
 def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: optax.Schedule,
                     multi_agent: bool, mesh: Optional[Mesh] = None, pack_vectors: bool = True,
-                    microbatches: int = 1) -> PackedStep:
+                    microbatches: int = 1, flat_all_reduce: Optional[bool] = None) -> PackedStep:
     """The jitted `train_step(state, batch) -> (state, metrics)`; the input state is donated.
     With `pack_vectors` the subgraphs run on the batch's real vectors only (one compilation
     per distinct `PackBudget`; pass `pack=step.pack_for(host_batch)` to skip reading it back).
@@ -270,20 +308,34 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
     (`accumulated_value_and_grad`): with a fraction of the activation memory (faster on a
     CPU, where big temporaries are slow); the same loss and gradient up to float rounding
     when dropout is off (each microbatch draws its own dropout masks).
+    With `flat_all_reduce` (default: when the mesh spans several processes) each device
+    computes its rows' gradient and one flat buffer is all-reduced
+    (`sharded_value_and_grad`; dropout masks then drawn per device); otherwise XLA
+    partitions the whole-batch gradient and all-reduces each gradient array.
 
     metrics: loss, loss_reg, loss_cls, loss_end, grad_norm, lr (of this step) and finite.
     When the loss or the gradient norm is not finite the returned state is the input state
     unchanged (`finite` False): the caller stops, and nothing bad can be saved."""
 
+    if flat_all_reduce is None:
+        flat_all_reduce = mesh is not None and len({d.process_index for d in mesh.devices.flat}) > 1
+    sharded = flat_all_reduce and mesh is not None and mesh.devices.size > 1
+
     def train_step(state: TrainState, batch: Batch, pack: Optional[PackBudget]):
         rng = jax.random.fold_in(state.rng, state.step)
 
-        def loss_fn(params, batch, rng):
+        def loss_fn(params, batch, rng, pack):
             out = model.apply({"params": params}, batch, deterministic=False, rngs={"dropout": rng}, pack=pack)
             loss, terms = adapt_loss(out, batch, multi_agent)
             return loss, (terms, loss_mask(batch, multi_agent).sum().astype(jnp.float32))
 
-        (loss, terms), grads = accumulated_value_and_grad(loss_fn, state.params, batch, rng, microbatches)
+        if sharded:
+            local_pack = pack and PackBudget(*((1, n) for _, n in pack))  # one group per device
+            (loss, terms), grads = sharded_value_and_grad(functools.partial(loss_fn, pack=local_pack), state.params,
+                                                          batch, rng, mesh, microbatches)
+        else:
+            (loss, terms), grads = accumulated_value_and_grad(functools.partial(loss_fn, pack=pack),
+                                                              state.params, batch, rng, microbatches)
         grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -322,7 +374,7 @@ def compiled_steps(model_cfg, tc: TrainConfig, mesh: Optional[Mesh]) -> Steps:
     tx, schedule = make_optimizer(tc)
     microbatches = tc.batch_size // (tc.microbatch_size or tc.batch_size)
     return Steps(model, tx, make_train_step(model, tx, schedule, tc.multi_agent, mesh, tc.pack_vectors,
-                                            microbatches),
+                                            microbatches, tc.flat_all_reduce),
                  make_eval_step(model, tc.multi_agent, mesh, tc.pack_vectors), make_init(model, tx, mesh))
 
 
@@ -330,7 +382,7 @@ def _step_key(tc: TrainConfig) -> TrainConfig:
     """`tc` with the fields that do not change the compiled steps set to defaults."""
     return TrainConfig(learning_rate=tc.learning_rate, num_steps=tc.num_steps, milestones=tc.milestones,
                        gamma=tc.gamma, multi_agent=tc.multi_agent, pack_vectors=tc.pack_vectors,
-                       microbatch_size=tc.microbatch_size,
+                       microbatch_size=tc.microbatch_size, flat_all_reduce=tc.flat_all_reduce,
                        batch_size=tc.batch_size if tc.microbatch_size else TrainConfig.batch_size)
 
 

@@ -20,7 +20,10 @@ pytestmark = pytest.mark.slow  # a one-process run and two runs of two processes
 def test_two_processes_train_like_one_process_with_two_devices_and_stop_together(tmp_path):
     runner = Runner(tmp_path)
     ref_dir = tmp_path / "one_process"
-    proc, _ = runner.run(ref_dir, env=dict(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    # the two processes all-reduce one flat gradient buffer (the default across processes,
+    # train.flat_all_reduce), so the one-process reference does too
+    proc, _ = runner.run(ref_dir, env=dict(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                         sets=["train.flat_all_reduce=true"])
     assert proc.returncode == 0, proc.stderr[-3000:]
 
     # SIGTERM reaches process 1 only, inside step 5: both finish step 5, checkpoint it

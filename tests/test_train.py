@@ -142,9 +142,10 @@ _DEVICES_SCRIPT = textwrap.dedent("""
     # parameters a faithful record of the gradients. The sharding is the same either way.
     model, schedule = ADAPT(cfg.model), T.lr_schedule(cfg.train)
     tx = optax.sgd(schedule)
-    for n in (1, 4):
+    # "4flat": each device its own rows in 2 microbatches, one flat gradient all-reduce
+    for name, n, kw in (("1", 1, {{}}), ("4", 4, {{}}), ("4flat", 4, dict(flat_all_reduce=True, microbatches=2))):
         mesh = T.make_mesh(jax.devices()[:n])
-        step_fn = T.make_train_step(model, tx, schedule, True, mesh)
+        step_fn = T.make_train_step(model, tx, schedule, True, mesh, **kw)
         state = T.init_state(model, tx, 0, mesh)
         put = T.batch_putter(mesh)
         losses, norms = [], []
@@ -156,9 +157,12 @@ _DEVICES_SCRIPT = textwrap.dedent("""
             losses.append(float(m["loss"])); norms.append(float(m["grad_norm"]))
         leaf = jax.tree.leaves(state.params)[0]
         assert leaf.sharding.is_fully_replicated and len(leaf.sharding.device_set) == n
-        np.savez(os.path.join({out!r}, f"params{{n}}.npz"),
+        hlo = step_fn.fn.lower(state, sharded, step_fn.pack_for(b)).compile().as_text()
+        shapes = [l.split(" = ", 1)[1].split(" all-reduce")[0] for l in hlo.splitlines()
+                  if " all-reduce(" in l or " all-reduce-start(" in l]
+        np.savez(os.path.join({out!r}, f"params{{name}}.npz"),
                  *[np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))])
-        out[n] = dict(losses=losses, norms=norms, step=int(state.step))
+        out[name] = dict(losses=losses, norms=norms, step=int(state.step), all_reduces=shapes)
     try:
         T.check_batch_size(6, T.make_mesh())
         out["error"] = None
@@ -177,14 +181,22 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))
     out = json.loads(line[len("RESULT "):])
-    one, four = out["1"], out["4"]
-    assert one["step"] == four["step"] == 2
-    np.testing.assert_allclose(four["losses"], one["losses"], rtol=1e-5)
-    np.testing.assert_allclose(four["norms"], one["norms"], rtol=1e-4)
-    p1, p4 = np.load(tmp_path / "params1.npz"), np.load(tmp_path / "params4.npz")
-    assert len(p1.files) == len(p4.files) > 10
-    for k in p1.files:
-        np.testing.assert_allclose(p4[k], p1[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    one = out["1"]
+    p1 = np.load(tmp_path / "params1.npz")
+    for name in ("4", "4flat"):
+        four = out[name]
+        assert one["step"] == four["step"] == 2
+        np.testing.assert_allclose(four["losses"], one["losses"], rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(four["norms"], one["norms"], rtol=1e-4, err_msg=name)
+        p4 = np.load(tmp_path / f"params{name}.npz")
+        assert len(p1.files) == len(p4.files) > 10
+        for k in p1.files:
+            np.testing.assert_allclose(p4[k], p1[k], rtol=1e-5, atol=1e-6, err_msg=f"{name} {k}")
+    # XLA's partitioning all-reduces the gradient arrays as a tuple; the flat step all of
+    # them (and the loss terms and weights) as one f32[n] buffer
+    assert any(s.startswith("(") for s in out["4"]["all_reduces"]), out["4"]["all_reduces"]
+    (flat,) = out["4flat"]["all_reduces"]
+    assert flat.startswith("f32[") and flat.count(",") == 0, flat
     assert out["error"] is not None and "train.batch_size=6 is not divisible by the 4 devices" in out["error"]
 
 

@@ -157,17 +157,18 @@ class Runner:
         env.update({f"ROBUST_{k.upper()}": str(v) for k, v in hooks.items()}, **extra)
         return env
 
-    def _argv(self, workdir: Path) -> list[str]:
+    def _argv(self, workdir: Path, sets: Sequence[str] = ()) -> list[str]:
         return [sys.executable, str(self.driver), "train", "--config", str(REPO / "configs" / "synthetic.py"),
-                *_set(TINY), "--workdir", str(workdir), "--no-progress"]
+                *_set([*TINY, *sets]), "--workdir", str(workdir), "--no-progress"]
 
     def _trace(self) -> Path:
         self.count += 1
         return self.tmp / f"trace{self.count}.jsonl"
 
-    def run(self, workdir: Path, env: Optional[dict] = None, **hooks) -> tuple[subprocess.CompletedProcess, list]:
+    def run(self, workdir: Path, env: Optional[dict] = None, sets: Sequence[str] = (),
+            **hooks) -> tuple[subprocess.CompletedProcess, list]:
         trace = self._trace()
-        proc = subprocess.run(self._argv(workdir), cwd=self.tmp, env=self._env(trace, hooks, env or {}),
+        proc = subprocess.run(self._argv(workdir, sets), cwd=self.tmp, env=self._env(trace, hooks, env or {}),
                               capture_output=True, text=True, timeout=300)
         return proc, _records(trace)
 
