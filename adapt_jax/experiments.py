@@ -536,7 +536,8 @@ def run_experiments(
 
     meta = dict(budget=budget, budget_overrides=budget_overrides(base, b),
                 overrides=list(overrides), data=dict(format=base.data.format, path=base.data.path),
-                seeds=list(seeds), sigmas=[_sigma_key(s) for s in sigmas])
+                seeds=list(seeds), sigmas=[_sigma_key(s) for s in sigmas],
+                multi_agent=any_cfg.train.multi_agent)
     results = _merge_base(out_dir / "results.json", meta)
     results["experiments"] = sorted(set(results.get("experiments", [])) | set(selected),
                                     key=lambda e: list(EXPERIMENTS).index(e))
@@ -598,12 +599,14 @@ def aggregate(runs: Sequence[Mapping[str, Any]]) -> dict:
             mean[k], std[k] = mean_std([r["metrics"].get(k) for r in runs])
     noise_mean: dict = {}
     noise_std: dict = {}
-    for sigma in runs[0].get("noise", {}):
-        noise_mean[sigma], noise_std[sigma] = {}, {}
-        for k in runs[0]["noise"][sigma]:
-            noise_mean[sigma][k], noise_std[sigma][k] = mean_std(
-                [r.get("noise", {}).get(sigma, {}).get(k) for r in runs])
-    return dict(mean=mean, std=std, noise_mean=noise_mean, noise_std=noise_std)
+    noise_runs: dict = {}  # sigma -> how many of the runs have that level (a seed may lack a sweep)
+    sigmas = sorted({sig for r in runs for sig in r.get("noise", {})}, key=float)
+    for sigma in sigmas:
+        swept = [r["noise"][sigma] for r in runs if sigma in r.get("noise", {})]
+        noise_mean[sigma], noise_std[sigma], noise_runs[sigma] = {}, {}, len(swept)
+        for k in swept[0]:
+            noise_mean[sigma][k], noise_std[sigma][k] = mean_std([m.get(k) for m in swept])
+    return dict(mean=mean, std=std, noise_mean=noise_mean, noise_std=noise_std, noise_runs=noise_runs)
 
 
 def format_cell(mean: Optional[float], std: Optional[float], digits: int = 3) -> str:
@@ -642,9 +645,11 @@ def format_tables(results: dict) -> str:
     have = results.get("variants", {})
     out = [f"# Experiments: budget `{results.get('budget')}`, data {src}", ""]
     n_scored = next((r["runs"][0]["metrics"].get("num_scored_agents") for r in have.values()), None)
+    scored = ("multi-agent (every scored agent)" if results.get("multi_agent", True)
+              else "single-agent (the focal agent of each scene)")
     out.append(f"Validation: {results.get('num_val_scenes', '?')} scenes, {n_scored if n_scored is not None else '?'} "
                f"scored agents; mean ± std over {len(seeds)} seed(s) ({', '.join(map(str, seeds))}); "
-               f"metrics of the final step, multi-agent (every scored agent), in metres except MR_6.")
+               f"metrics of the final step, {scored}, in metres except MR_6.")
     env = results.get("environment", {})
     if env:
         out.append(f"Latency: median of {LATENCY_REPEATS} jitted batch-1 predictions of one validation scene "
@@ -673,10 +678,20 @@ def format_tables(results: dict) -> str:
                     f"on the observed coordinates", ""]
             out.append(_row(["variant", *[f"σ = {s}" for s in sigmas]]))
             out.append(_row(["---"] + ["---:"] * len(sigmas)))
+            partial = False
             for v in noisy:
                 nm, ns = have[v]["noise_mean"], have[v]["noise_std"]
-                out.append(_row([have[v]["label"], *[format_cell(nm.get(s, {}).get(m), ns.get(s, {}).get(m))
-                                                     for s in sigmas]]))
+                runs, counts = len(have[v].get("runs", [])), have[v].get("noise_runs", {})
+                cells = []
+                for s in sigmas:
+                    cell = format_cell(nm.get(s, {}).get(m), ns.get(s, {}).get(m))
+                    if s in nm and counts.get(s, runs) < runs:
+                        cell, partial = f"{cell} ({counts[s]} of {runs} seeds)", True
+                    cells.append(cell)
+                out.append(_row([have[v]["label"], *cells]))
+            if partial:
+                out.append("")
+                out.append("A cell marked (k of n seeds) averages the seeds whose run has that noise level.")
             out.append("")
     if results.get("elapsed_s") is not None:
         out.append(f"Wall time of the last command: {results['elapsed_s'] / 60:.1f} min.")

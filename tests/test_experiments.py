@@ -178,6 +178,24 @@ def test_variants_and_budgets_are_valid_configs():
     assert ex.median_agents_index([5, 2, 9, 2, 7]) == 0  # sorted 2 2 5 7 9: the median 5
 
 
+def test_tables_say_how_many_seeds_a_noise_cell_averages_and_which_agents_are_scored():
+    metrics = lambda x: {"minADE_6": x, "minFDE_6": 2 * x, "MR_6": 0.1, "num_scored_agents": 7}  # noqa: E731
+    runs = [dict(seed=0, metrics=metrics(1.0), noise={}),  # seed 0 without a sweep
+            dict(seed=1, metrics=metrics(3.0), noise={"0.4": metrics(5.0)}),
+            dict(seed=2, metrics=metrics(2.0), noise={"0.4": metrics(7.0)})]
+    agg = ex.aggregate(runs)
+    assert agg["noise_runs"] == {"0.4": 2} and agg["noise_mean"]["0.4"]["minADE_6"] == 6.0
+    assert agg["mean"]["minADE_6"] == 2.0
+    results = dict(seeds=[0, 1, 2], experiments=["head", "noise"], data=dict(format="synthetic"),
+                   variants={"adaptive": dict(label="ADAPT", parameters=10, latency=None, runs=runs, **agg)})
+    md = ex.format_tables(results)
+    assert "6.000 ± 1.414 (2 of 3 seeds)" in md and "multi-agent (every scored agent)" in md
+    assert "single-agent (the focal agent of each scene)" in ex.format_tables(dict(results, multi_agent=False))
+    full = [dict(r, noise={"0.4": metrics(5.0)}) for r in runs]
+    assert "of 3 seeds" not in ex.format_tables(dict(results, variants={"adaptive": dict(
+        label="ADAPT", parameters=10, latency=None, runs=full, **ex.aggregate(full))}))
+
+
 @pytest.mark.realdata
 def test_validation_scenes_mirror_build_datasets_on_interaction():
     if not INTERACTION.is_dir():

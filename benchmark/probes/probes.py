@@ -1,0 +1,208 @@
+"""Probes behind benchmark/NOTES.md's "Measured on 2026-12-14, third stop" section.
+
+    python benchmark/probes/probes.py dots                       # dot shapes of the b16 step and the b1 forward
+    taskset -c 0 python benchmark/probes/probes.py rates --threads 1 --which train_b16
+    python benchmark/probes/probes.py rates --threads 2 --which predict_b1
+    python benchmark/probes/probes.py latency                    # b1 forward from the scene dict
+    taskset -c 0 python benchmark/probes/probes.py latency       # the same, the process on one core
+    python benchmark/probes/probes.py step --batch 16            # one process, 2 CPU devices
+    python benchmark/probes/probes.py launch --batch 16          # 2 processes (jax.distributed), one core each
+
+Full-size model (the official config, adaptive head), the benchmark's workload padded to
+A=40, L=200 for training. Each run prints medians; compare runs made one after another.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import os
+import re
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+OUT = Path(os.environ.get("PROBE_DIR", "/tmp/adapt_probes"))
+PAD = dict(A=40, Va=19, L=200, Vl=9)
+
+
+def _median_ms(call, n: int, warmup: int) -> float:
+    for _ in range(warmup):
+        call()
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        call()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts) * 1e3
+
+
+def _system(multi_process: bool = False):
+    import jax
+
+    from adapt_jax import benchmark as bm
+    from adapt_jax.train import batch_putter, make_mesh
+
+    variables, _ = bm.initial_weights(True, 0, False)
+    js = bm.JaxSystem(variables, True, 1e-4, None, microbatch=16)
+    if multi_process:  # the benchmark's system is single-process: a global mesh, local rows
+        js.mesh = make_mesh(jax.devices())
+        js.devices = js.mesh.devices.size
+        js.put = batch_putter(js.mesh)
+    return bm, js
+
+
+def _train_call(bm, js, batch_size: int):
+    import numpy as np
+
+    host = bm.make_batch(bm.argoverse_like_scenes(np.random.default_rng(0), batch_size), PAD)
+    pack = bm.JaxSystem.pack_for(js, [host])  # from the host batch (device rows may be remote)
+    js.pack_for = lambda batches, pack_vectors=True: pack
+    try:
+        return js.stepper([js.put(host)])
+    finally:
+        del js.pack_for
+
+
+def dots(_args) -> None:
+    """The dot ops (batch, M, N, K) of the compiled b16 train step (2 devices, per device)
+    and of the b1 forward, from the optimized HLO."""
+    import numpy as np
+
+    bm, js = _system()
+    OUT.mkdir(parents=True, exist_ok=True)
+    one, _ = _train_call(bm, js, 16)
+    scene = bm.argoverse_like_scene(np.random.default_rng(1), 20, 150)
+    forward = js._forward_compiled(js.put(bm.make_batch([scene])))[0]
+    for name, text in (("train_b16", one.compiled.as_text()), ("predict_b1", forward.as_text())):
+        found = _parse_dots(text)
+        (OUT / f"{name}.dots.json").write_text(json.dumps(found))
+        shapes = collections.Counter((d["b"], d["M"], d["N"], d["K"]) for d in found)
+        print(f"{name}: {len(found)} dots, {sum(d['flops'] for d in found) / 1e9:.3f} GFLOP, "
+              f"{len(shapes)} shapes")
+
+
+def _parse_dots(hlo: str) -> list[dict]:
+    assign = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = \w+\[([\d,]*)\]")
+    shapes: dict[str, list[int]] = {}
+    out = []
+    for line in hlo.splitlines():
+        m = assign.match(line)
+        if m:
+            shapes[m.group(1)] = [int(x) for x in m.group(2).split(",") if x]
+        if " dot(" not in line:
+            continue
+        a, b = re.search(r" dot\(%([\w.\-]+), %([\w.\-]+)\)", line).groups()
+        lhs, rhs = shapes[a], shapes[b]
+
+        def dims(key):
+            mm = re.search(key + r"=\{([\d,]*)\}", line)
+            return [int(x) for x in mm.group(1).split(",") if x] if mm else []
+
+        lb, rb, lc, rc = (dims(k) for k in ("lhs_batch_dims", "rhs_batch_dims", "lhs_contracting_dims",
+                                            "rhs_contracting_dims"))
+        size = lambda s, ix: math.prod(s[i] for i in ix)  # noqa: E731
+        B, K = size(lhs, lb), size(lhs, lc)
+        M = size(lhs, [i for i in range(len(lhs)) if i not in lb + lc])
+        N = size(rhs, [i for i in range(len(rhs)) if i not in rb + rc])
+        out.append(dict(b=B, M=M, N=N, K=K, flops=2 * B * M * N * K))
+    return out
+
+
+def rates(args) -> None:
+    """Each dot shape alone, (b, M, K) @ (b, K, N) in the best layout, with XLA (one jitted
+    call per product) and torch (MKL), medians; the sum over the program's dots."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(args.threads)
+    found = json.loads((OUT / f"{args.which}.dots.json").read_text())
+    shapes = collections.Counter((d["b"], d["M"], d["N"], d["K"]) for d in found)
+    mm = jax.jit(jnp.matmul)
+    tot = dict(xla=0.0, torch=0.0, best=0.0)
+    for (b, M, N, K), count in shapes.items():
+        rng = np.random.default_rng(0)
+        x, y = rng.standard_normal((b, M, K), np.float32), rng.standard_normal((b, K, N), np.float32)
+        if b == 1:
+            x, y = x[0], y[0]
+        n = max(5, min(200, int(2e8 / (2 * b * M * N * K))))
+        jx, jy = jnp.asarray(x), jnp.asarray(y)
+        tx, ty = torch.from_numpy(x), torch.from_numpy(y)
+        out = torch.matmul(tx, ty)
+        t_x = _median_ms(lambda: mm(jx, jy).block_until_ready(), n, 2)
+        t_t = _median_ms(lambda: torch.matmul(tx, ty, out=out), n, 2)
+        tot["xla"] += count * t_x
+        tot["torch"] += count * t_t
+        tot["best"] += count * min(t_x, t_t)
+    gflop = sum(d["flops"] for d in found) / 1e9
+    print(f"{args.which}, {args.threads} thread(s): {gflop:.3f} GFLOP of dots; XLA {tot['xla']:.1f} ms, "
+          f"torch {tot['torch']:.1f} ms, best per shape {tot['best']:.1f} ms "
+          f"({gflop / tot['best'] * 1e3:.0f} GFLOP/s)")
+
+
+def latency(_args) -> None:
+    """The benchmark's b1 prediction (20 agents, 150 lanes) from the scene dict: collate,
+    device_put, forward; medians of 60."""
+    import numpy as np
+
+    bm, js = _system()
+    scene = bm.argoverse_like_scene(np.random.default_rng(1), 20, 150)
+    batch = bm.make_batch([scene])
+    fn, _ = js.predict_fn(js.put(batch))
+    pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
+    ms = _median_ms(lambda: fn(js.put(bm.make_batch([scene], pad))), 60, 5)
+    print(f"b1 latency {ms:.2f} ms on CPUs {sorted(os.sched_getaffinity(0))}")
+
+
+def step(args) -> None:
+    """The project's train step at --batch on every device of every process (medians of 10
+    after 2 warm-up steps); XLA compile time."""
+    import jax
+
+    from adapt_jax.train import maybe_initialize_distributed
+
+    multi = maybe_initialize_distributed()
+    bm, js = _system(multi_process=multi)
+    one, info = _train_call(bm, js, args.batch)
+    ms = _median_ms(one, 10, 2)
+    print(f"process {jax.process_index()}/{jax.process_count()}, {jax.device_count()} devices, "
+          f"batch {args.batch} (devices x microbatches {js.layout(args.batch)}): step {ms:.0f} ms, "
+          f"XLA compile {info['compile_s']:.1f} s", flush=True)
+
+
+def launch(args) -> None:
+    """`step` in 2 processes joined by jax.distributed (gloo), process i pinned to CPU i."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    procs = []
+    for i in range(2):
+        env = dict(os.environ, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                   JAX_PROCESS_ID=str(i))
+        env.pop("XLA_FLAGS", None)
+        procs.append(subprocess.Popen([sys.executable, __file__, "step", "--batch", str(args.batch)], env=env,
+                                      preexec_fn=lambda i=i: os.sched_setaffinity(0, {i})))
+    sys.exit(max(p.wait() for p in procs))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("probe", choices=("dots", "rates", "latency", "step", "launch"))
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
+    args = ap.parse_args()
+    if args.probe in ("dots", "step") and "JAX_COORDINATOR_ADDRESS" not in os.environ:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   " --xla_force_host_platform_device_count=2").strip()
+    globals()[args.probe](args)
+
+
+if __name__ == "__main__":
+    main()
