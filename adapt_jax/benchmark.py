@@ -521,83 +521,6 @@ class JaxSystem:
         return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
 
 
-class PinnedJaxSystem:
-    """JAX's batch-1 prediction in a child process pinned to one CPU, with one XLA device.
-
-    On this 2-vCPU machine XLA's two intra-op threads hand each small op across cores, and
-    a single-scene forward runs faster on one core (benchmark/NOTES.md). The child gets the
-    same weights and scene dicts; each timed call is a round trip over a pipe (included in
-    the time): collate, device_put, forward, wait. Peak RSS is the child's, not measured."""
-
-    name = "jax_1cpu"
-
-    def __init__(self, variables: dict, multi_agent: bool, compiler_options: Optional[dict], cpu: int = 0):
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: its own JAX, one device
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_pinned_worker, args=(child, cpu, variables, multi_agent, compiler_options),
-                                 daemon=True)
-        self._proc.start()
-        child.close()
-        self._keys = itertools.count()
-        self.cpu = cpu
-
-    def _ask(self, msg: tuple) -> Any:
-        self._conn.send(msg)
-        kind, value = self._conn.recv()
-        if kind == "error":
-            raise RuntimeError(f"benchmark: the JAX process pinned to CPU {self.cpu} failed:\n{value}")
-        return value
-
-    def scenes_call(self, scenes: Sequence[SceneDict], batch: Batch) -> tuple[Callable[[], Any], dict]:
-        """A call predicting `scenes` (collated to `batch`'s shape) in the child; -> call, info."""
-        key = next(self._keys)
-        pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
-        info = self._ask(("setup", key, list(scenes), pad))
-        return (lambda: self._ask(("run", key))), dict(info, cpu=self.cpu)
-
-    def close(self) -> None:
-        if self._proc.is_alive():
-            try:
-                self._conn.send(("stop",))
-            except (BrokenPipeError, OSError):
-                pass
-            self._proc.join(10)
-        if self._proc.is_alive():
-            self._proc.kill()
-
-
-def _pinned_worker(conn, cpu: int, variables: dict, multi_agent: bool, compiler_options: Optional[dict]) -> None:
-    """PinnedJaxSystem's child: pins itself before JAX starts, then serves setup/run requests."""
-    import re
-    import traceback
-
-    os.sched_setaffinity(0, {cpu})
-    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", "")).strip()
-    os.environ["XLA_FLAGS"] = flags
-    calls: dict[int, Callable[[], Any]] = {}
-    system = None
-    while True:
-        msg = conn.recv()
-        if msg[0] == "stop":
-            return
-        try:
-            if system is None:
-                system = JaxSystem(variables, multi_agent, 1e-4, compiler_options, microbatch=None)
-            if msg[0] == "setup":
-                _, key, scenes, pad = msg
-                fn, info = system.predict_fn(system.put(make_batch(scenes, pad)))
-                calls[key] = lambda fn=fn, scenes=scenes, pad=pad: fn(system.put(make_batch(scenes, pad)))
-                conn.send(("ok", dict(info, devices=len(system.jax.devices()),
-                                      cpus=sorted(os.sched_getaffinity(0)))))
-            else:
-                calls[msg[1]]()
-                conn.send(("ok", None))
-        except Exception:  # noqa: BLE001 - reported to the parent, which raises
-            conn.send(("error", traceback.format_exc()))
-
-
 class TorchSystem:
     """The project's padded-batch torch reference (adapt_jax.interop.torch_reference)."""
 
@@ -790,8 +713,7 @@ def _ratios(res: dict[str, Any], key: str = "median_s") -> dict[str, float]:
     """Speed-ups of the first-named system (>1: it is faster): the ratio of the medians, and
     (`..._paired_median`, `..._paired_range`) the median and range of the per-round ratios."""
     out: dict[str, Any] = {}
-    for a, b in (("jax", "torch"), ("jax", "official"), ("torch", "official"),
-                 ("jax_1cpu", "torch"), ("jax_1cpu", "official"), ("jax_1cpu", "jax")):
+    for a, b in (("jax", "torch"), ("jax", "official"), ("torch", "official")):
         if a in res and b in res and key in res[a] and key in res[b]:
             out[f"{a}_speedup_vs_{b}"] = res[b][key] / res[a][key]
             ta, tb = res[a].get("times_s"), res[b].get("times_s")
@@ -818,8 +740,6 @@ class Runner:
         with its forward (JAX: collate to `batch`'s shape and device_put; the torch reference:
         the same collate and torch tensors; official: its per-scene tensors, padded inside its
         forward), so that no system's padding is left out of the time."""
-        if hasattr(system, "scenes_call"):  # the conversion and forward run in another process
-            return system.scenes_call(scenes, batch)
         fn, info = system.predict_fn(self._inputs(name, scenes, batch))
         if name == "official":
             return (lambda: fn(system.put(scenes))), info
@@ -827,20 +747,18 @@ class Runner:
         return (lambda: fn(system.put(make_batch(scenes, pad)))), info
 
     def _warm(self, label: str, make: Callable[[str, Any], tuple[Callable[[], Any], dict]],
-              warmup: int, systems: Optional[dict[str, Any]] = None
-              ) -> tuple[dict[str, Callable[[], Any]], dict[str, dict]]:
+              warmup: int) -> tuple[dict[str, Callable[[], Any]], dict[str, dict]]:
         """Per system: build its call (JAX: compile), then run the warm-up calls, one system at
         a time, inside a PeakRSS window (the memory numbers: the run's own, not compilation's),
         -> calls, infos."""
         calls, infos = {}, {}
-        for name, system in (systems or self.systems).items():
+        for name, system in self.systems.items():
             _log(f"{label}: {name} build + warm-up")
             call, info = make(name, system)
             with PeakRSS() as mem:
                 for _ in range(max(1, warmup)):
                     call()
-            remote = hasattr(system, "scenes_call")  # this process's RSS says nothing of it
-            calls[name], infos[name] = call, dict(info, **({} if remote else mem.result))
+            calls[name], infos[name] = call, dict(info, **mem.result)
         return calls, infos
 
     def train(self, scene_sets: Sequence[Sequence[SceneDict]], pad: dict[str, int],
@@ -870,17 +788,13 @@ class Runner:
         return entry
 
     def predict(self, scenes: Sequence[SceneDict], pad: Optional[dict[str, int]], repeats: int,
-                warmup: int, label: str, batch: Optional[Batch] = None,
-                extra: Optional[dict[str, Any]] = None) -> dict[str, Any]:
-        """One prediction entry: every system (and the `extra` ones, e.g. PinnedJaxSystem)
-        predicting `scenes` from the scene dicts, interleaved."""
+                warmup: int, label: str, batch: Optional[Batch] = None) -> dict[str, Any]:
         batch = make_batch(scenes, pad) if batch is None else batch
         entry: dict[str, Any] = dict(batch_size=len(scenes), padded_shape=batch.shape)
-        systems = {**self.systems, **(extra or {})}
         calls, infos = self._warm(f"predict {label}",
-                                  lambda n, s: self._scenes_to_predictions(n, s, scenes, batch), warmup, systems)
+                                  lambda n, s: self._scenes_to_predictions(n, s, scenes, batch), warmup)
         times = measure_interleaved(calls, repeats)
-        for name in systems:
+        for name in self.systems:
             entry[name] = dict(times[name], **infos[name], scenes_per_s=len(scenes) / times[name]["median_s"])
         entry["ratios"] = _ratios(entry)
         return entry
@@ -1153,11 +1067,6 @@ def table(report: dict[str, Any]) -> str:
     pr = report.get("predict", {})
     if "latency" in pr:
         add("predict latency b1 (ms)", pr["latency"], "median_s", "ms", ratios=True)
-        lat = pr["latency"]
-        if "jax_1cpu" in lat:  # the JAX column: the child process pinned to one CPU
-            pinned = dict(lat, jax=lat["jax_1cpu"], ratios={
-                k.replace("jax_1cpu_", "jax_"): v for k, v in lat["ratios"].items() if k.startswith("jax_1cpu_")})
-            add("  JAX process pinned to 1 CPU (ms)", pinned, "median_s", "ms", ratios=True)
     if "throughput" in pr:
         b = pr["throughput"]["batch_size"]
         add(f"predict b{b} (ms)", pr["throughput"], "median_s", "ms", ratios=True)
@@ -1267,9 +1176,6 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--microbatch", type=int, default=None,
                     help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
                          "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")
-    ap.add_argument("--pinned-cpu", type=int, default=0,
-                    help="also time JAX's batch-1 prediction in a child process pinned to this CPU "
-                         "(one XLA device; default 0; -1: not)")
     ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
                     help="adaptive = multi-agent (default), static = single-agent")
     ap.add_argument("--seed", type=int, default=0)
@@ -1401,18 +1307,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         lap("train")
     if "predict" in sections:
         lat_scene = argoverse_like_scene(np.random.default_rng(args.seed + 1), *plan.latency_scene)
-        pinned = None
-        if args.pinned_cpu >= 0 and args.pinned_cpu in os.sched_getaffinity(0):
-            pinned = PinnedJaxSystem(variables, multi, plan.compiler_options, args.pinned_cpu)
-        try:
-            latency = runner.predict([lat_scene], pad if plan.common_pad else None, plan.latency_repeats, 3,
-                                     f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes",
-                                     extra={pinned.name: pinned} if pinned else None)
-        finally:
-            if pinned:
-                pinned.close()
         report["predict"] = dict(
-            latency=latency,
+            latency=runner.predict([lat_scene], pad if plan.common_pad else None, plan.latency_repeats, 3,
+                                   f"b1 {plan.latency_scene[0]} agents {plan.latency_scene[1]} lanes"),
             throughput=runner.predict(predict_scenes, pad_for(predict_scenes), plan.predict_repeats, 1,
                                       f"b{plan.predict_batch}"))
         lap("predict")
