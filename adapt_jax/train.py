@@ -281,7 +281,7 @@ def sharded_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng: ja
     dropout key folded with its index) and the weighted sums of all devices are added in
     one all-reduce of a single flat buffer. XLA would otherwise all-reduce each of the ~270
     gradient arrays as one operand of a tuple; with gloo between two processes that took
-    438 ms per step against 13 ms for one buffer (benchmark/NOTES.md). The price is
+    438 ms (of a 1.08 s step) against 13 ms for one buffer (benchmark/NOTES.md). The price is
     compile time: splitting the buffer back into ~270 arrays doubles the full-size step's
     XLA compile (13 -> 26 s).
     `loss_fn(params, local_batch, rng)` sees the device's rows only."""

@@ -20,10 +20,8 @@ import math
 import os
 import re
 import socket
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 OUT = Path(os.environ.get("PROBE_DIR", "/tmp/adapt_probes"))
@@ -31,14 +29,9 @@ PAD = dict(A=40, Va=19, L=200, Vl=9)
 
 
 def _median_ms(call, n: int, warmup: int) -> float:
-    for _ in range(warmup):
-        call()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        call()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+    from adapt_jax.benchmark import measure
+
+    return measure(call, n, warmup)["median_s"] * 1e3
 
 
 def _system(multi_process: bool = False):
