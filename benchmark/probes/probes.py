@@ -3,6 +3,7 @@
     python benchmark/probes/probes.py dots                       # dot shapes of the b16 step and the b1 forward
     taskset -c 0 python benchmark/probes/probes.py rates --threads 1 --which train_b16
     python benchmark/probes/probes.py rates --threads 2 --which predict_b1
+    taskset -c 0 python benchmark/probes/probes.py dot-trace --batch 8   # dots' rate inside the step
     python benchmark/probes/probes.py latency                    # b1 forward from the scene dict
     taskset -c 0 python benchmark/probes/probes.py latency       # the same, the process on one core
     python benchmark/probes/probes.py step --batch 16            # one process, 2 CPU devices
@@ -106,6 +107,78 @@ def _parse_dots(hlo: str) -> list[dict]:
     return out
 
 
+def dot_trace(args) -> None:
+    """The train step at --batch on one device (run it under `taskset -c 0`): a profiler
+    trace's time per op that is or fuses a dot, grouped by the dot's shape, against its
+    FLOPs (the rate inside the program; compare `rates`)."""
+    import glob
+    import tempfile
+
+    import jax
+
+    bm, js = _system()
+    one, _ = _train_call(bm, js, args.batch)
+    dots_of = _op_dots(one.compiled.as_text())
+    one()
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(3):
+                one()
+        pd = jax.profiler.ProfileData.from_file(sorted(glob.glob(f"{d}/**/*.xplane.pb", recursive=True))[-1])
+    op_ms: collections.Counter = collections.Counter()
+    for plane in pd.planes:
+        for line in plane.lines:
+            if line.name == "python":
+                continue
+            end = -1
+            for e in sorted((e for e in line.events if "::" not in e.name), key=lambda e: e.start_ns):
+                if e.start_ns >= end:  # top-level events only
+                    op_ms[e.name] += e.duration_ns / 3 / 1e6
+                    end = e.start_ns + e.duration_ns
+    shapes: dict = collections.defaultdict(lambda: [0.0, 0, 0])  # shape -> ms, flops, ops
+    for name, ms in op_ms.items():
+        for d in dots_of.get(name, ()):  # a fusion with several dots: its time split by FLOPs
+            share = d["flops"] / sum(x["flops"] for x in dots_of[name])
+            acc = shapes[(d["b"], d["M"], d["N"], d["K"])]
+            acc[0] += ms * share
+            acc[1] += d["flops"]
+            acc[2] += 1
+    dot_ms, dot_fl = sum(v[0] for v in shapes.values()), sum(v[1] for v in shapes.values())
+    print(f"batch {args.batch}, CPUs {sorted(os.sched_getaffinity(0))}: {sum(op_ms.values()):.0f} ms of op "
+          f"time per step, {dot_ms:.0f} ms in ops with dots ({dot_fl / 1e9:.2f} GFLOP, "
+          f"{dot_fl / dot_ms / 1e6:.0f} GFLOP/s)")
+    for (b, M, N, K), (ms, fl, n) in sorted(shapes.items(), key=lambda kv: -kv[1][0])[:args.top]:
+        print(f"  ({b}, {M}, {K}) x ({b}, {K}, {N}) x{n}: {ms:.1f} ms, {fl / ms / 1e6:.0f} GFLOP/s")
+
+
+def _op_dots(hlo: str) -> dict[str, list[dict]]:
+    """HLO instruction name -> the dots it runs (itself, or those of the computation it calls)."""
+    head = re.compile(r"^(?:ENTRY )?%([\w.\-]+) .*\{$")
+    inst = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*? ([\w\-]+)\(")
+    comps: dict[str, list[str]] = collections.defaultdict(list)
+    comp = ""
+    for line in hlo.splitlines():
+        h = head.match(line)
+        if h:
+            comp = h.group(1)
+        else:
+            comps[comp].append(line)
+    inner = {c: _parse_dots("\n".join(lines)) for c, lines in comps.items()}
+    out: dict[str, list[dict]] = {}
+    for lines in comps.values():
+        plain = [line for line in lines if " dot(" not in line]
+        for line in lines:
+            m = inst.match(line)
+            if not m:
+                continue
+            calls = re.search(r"calls=%([\w.\-]+)", line)
+            if m.group(2) == "dot":
+                out[m.group(1)] = _parse_dots("\n".join(plain + [line]))
+            elif calls and inner.get(calls.group(1)):
+                out[m.group(1)] = inner[calls.group(1)]
+    return out
+
+
 def rates(args) -> None:
     """Each dot shape alone, (b, M, K) @ (b, K, N) in the best layout, with XLA (one jitted
     call per product) and torch (MKL), medians; the sum over the program's dots."""
@@ -186,15 +259,16 @@ def launch(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("dots", "rates", "latency", "step", "launch"))
+    ap.add_argument("probe", choices=("dots", "rates", "dot-trace", "latency", "step", "launch"))
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--top", type=int, default=12, help="dot-trace: shapes listed")
     ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
     args = ap.parse_args()
     if args.probe in ("dots", "step") and "JAX_COORDINATOR_ADDRESS" not in os.environ:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_force_host_platform_device_count=2").strip()
-    globals()[args.probe](args)
+    globals()[args.probe.replace("-", "_")](args)
 
 
 if __name__ == "__main__":
