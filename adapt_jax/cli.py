@@ -241,7 +241,7 @@ def cmd_predict(args) -> int:
     from adapt_jax.evaluate import Example, make_predict_step
     from adapt_jax.loss import scored_mask
     from adapt_jax.model.adapt import ADAPT
-    from adapt_jax.train import bucket_spec
+    from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, replicate
 
     fmt = _check_format(args.format)
     path = _check_input(args.input, fmt)
@@ -253,14 +253,17 @@ def cmd_predict(args) -> int:
     scenes = _scenes(cfg, fmt, path, args.max_scenes)
     if len(scenes) == 0:
         raise CLIError(f"{path}: no scenes to predict")
-    step = make_predict_step(ADAPT(cfg.model))
+    mesh = make_mesh()  # the batch sharded over the devices, like eval
+    check_batch_size(args.batch_size, mesh, "--batch-size")
+    step = make_predict_step(ADAPT(cfg.model), mesh)
+    variables, put = replicate(variables, mesh), batch_putter(mesh)
     multi = cfg.train.multi_agent
     rows: dict[str, list] = {k: [] for k in ("scene_index", "agent_id", "scored", "is_focal",
                                               "trajectories", "probabilities")}
     scene_info: dict[str, list] = {k: [] for k in ("scenario_id", "source", "origin", "rotation")}
     plotted = 0
     for batch, group in make_batches(iter(scenes), args.batch_size, bucket_spec(cfg.data), with_scenes=True):
-        traj, probs = (np.asarray(x) for x in step(variables, batch))
+        traj, probs = (np.asarray(x) for x in step(variables, put(batch), pack=step.pack_for(batch)))
         scored = np.asarray(scored_mask(batch, multi))
         for i, vs in enumerate(group):
             s = len(scene_info["scenario_id"])

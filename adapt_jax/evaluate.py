@@ -137,15 +137,20 @@ def make_eval_step(model: ADAPT, multi_agent: bool, mesh: Optional[Mesh] = None,
                       mesh.devices.size, pack_vectors)
 
 
-def make_predict_step(model: ADAPT, pack_vectors: bool = True) -> PackedStep:
+def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: bool = True) -> PackedStep:
     """Jitted (variables, batch) -> (trajectories (B, A, K, T, 2), probs (B, A, K)); needs
-    no ground truth (batches of scenes without a future work)."""
+    no ground truth (batches of scenes without a future work). `mesh`: as in
+    `make_eval_step`."""
 
     def step(variables, batch: Batch, pack: Optional[PackBudget]):
         out = model.apply(variables, batch, deterministic=True, pack=pack)
         return out.trajectories, jax.nn.softmax(out.logits / PROB_TEMPERATURE, axis=-1)
 
-    return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
+    if mesh is None:
+        return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data), out_shardings=repl),
+                      mesh.devices.size, pack_vectors)
 
 
 @dataclasses.dataclass

@@ -163,6 +163,20 @@ _DEVICES_SCRIPT = textwrap.dedent("""
         np.savez(os.path.join({out!r}, f"params{{name}}.npz"),
                  *[np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))])
         out[name] = dict(losses=losses, norms=norms, step=int(state.step), all_reduces=shapes)
+    # prediction (`adapt-jax predict`'s step) sharded over the 4 devices vs on one
+    from adapt_jax.evaluate import make_predict_step
+    variables = {{"params": jax.device_get(state.params)}}
+    preds = {{}}
+    for n in (1, 4):
+        mesh = T.make_mesh(jax.devices()[:n])
+        step = make_predict_step(model, mesh)
+        traj, probs = step(T.replicate(variables, mesh), T.batch_putter(mesh)(batches[0]),
+                           pack=step.pack_for(batches[0]))
+        assert len(traj.sharding.device_set) == n
+        preds[n] = (np.asarray(traj), np.asarray(probs))
+    out["predict_traj_diff"] = float(np.abs(preds[4][0] - preds[1][0]).max())
+    out["predict_prob_diff"] = float(np.abs(preds[4][1] - preds[1][1]).max())
+    out["predict_traj_scale"] = float(np.abs(preds[1][0]).max())
     try:
         T.check_batch_size(6, T.make_mesh())
         out["error"] = None
@@ -198,6 +212,9 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     (flat,) = out["4flat"]["all_reduces"]
     assert flat.startswith("f32[") and flat.count(",") == 0, flat
     assert out["error"] is not None and "train.batch_size=6 is not divisible by the 4 devices" in out["error"]
+    assert out["predict_traj_scale"] > 1.0
+    assert out["predict_traj_diff"] <= 1e-5 * out["predict_traj_scale"], out
+    assert out["predict_prob_diff"] <= 1e-6, out
 
 
 def test_batch_size_must_divide_the_device_count():
