@@ -8,6 +8,10 @@
     taskset -c 0 python benchmark/probes/probes.py latency       # the same, the process on one core
     python benchmark/probes/probes.py step --batch 16            # one process, 2 CPU devices
     python benchmark/probes/probes.py launch --batch 16          # 2 processes (jax.distributed), one core each
+    python benchmark/probes/probes.py precision                  # bf16 (AMX) and float32 emulation vs float32
+    python benchmark/probes/probes.py bf16-step --batch 16       # the step with bfloat16 dots
+    taskset -c 0 python benchmark/probes/probes.py ln-kernel --batch 8   # a C++ LayerNorm (jax.ffi)
+    python benchmark/probes/probes.py ln-kernel --batch 16 --flat        # the same on 2 devices
 
 Full-size model (the official config, adaptive head), the benchmark's workload padded to
 A=40, L=200 for training. Each run prints medians; compare runs made one after another.
@@ -257,15 +261,211 @@ def launch(args) -> None:
     sys.exit(max(p.wait() for p in procs))
 
 
+def _bf16_dots(mode: str):
+    """A context manager making every float32 `lax.dot_general` traced inside it take
+    bfloat16 operands: `unbatched` (products without batch dimensions, float32 result) or
+    `all` (bfloat16 result: XLA-CPU's DotThunk has no BF16 x BF16 = F32 batched product)."""
+    import contextlib
+
+    import jax
+    import jax.numpy as jnp
+    from jax._src.lax import lax as lax_impl
+
+    orig = lax_impl.dot_general
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, **kw):
+        f32 = getattr(lhs, "dtype", None) == jnp.float32 and getattr(rhs, "dtype", None) == jnp.float32
+        if f32 and (mode == "all" or not dimension_numbers[1][0]):
+            out_type = jnp.bfloat16 if mode == "all" else jnp.float32
+            return orig(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers, precision,
+                        preferred_element_type=out_type, **kw).astype(jnp.float32)
+        return orig(lhs, rhs, dimension_numbers, precision, preferred_element_type=preferred_element_type, **kw)
+
+    @contextlib.contextmanager
+    def patched():
+        lax_impl.dot_general = jax.lax.dot_general = dot_general
+        try:
+            yield
+        finally:
+            lax_impl.dot_general = jax.lax.dot_general = orig
+
+    return patched()
+
+
+def precision(_args) -> None:
+    """Faster arithmetic than float32 at the model's product shapes? XLA-CPU's dot-algorithm
+    presets, plain bfloat16 (AMX) and the bfloat16 x3 / x6 splits that emulate float32,
+    each in a jitted loop of 20 dependent products; medians, relative error vs float64."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax import lax
+
+    bf = jnp.bfloat16
+
+    def split(a):
+        hi = a.astype(bf)
+        r = a - hi.astype(jnp.float32)
+        mid = r.astype(bf)
+        return hi, mid, (r - mid.astype(jnp.float32)).astype(bf)
+
+    def d(a, b):
+        return jnp.dot(a, b, preferred_element_type=jnp.float32)
+
+    def x3(a, b):
+        (ah, am, _), (bh, bm, _) = split(a), split(b)
+        return (d(ah, bm) + d(am, bh)) + d(ah, bh)
+
+    def x6(a, b):
+        (ah, am, al), (bh, bm, bl) = split(a), split(b)
+        return ((d(am, bm) + d(ah, bl) + d(al, bh)) + (d(ah, bm) + d(am, bh))) + d(ah, bh)
+
+    variants = {"float32": lambda a, b: a @ b, "bfloat16": lambda a, b: d(a.astype(bf), b.astype(bf)),
+                "bf16 x3": x3, "bf16 x6": x6}
+    for preset in ("BF16_BF16_F32_X3", "BF16_BF16_F32_X6"):
+        variants[preset] = lambda a, b, p=getattr(lax.DotAlgorithmPreset, preset): jnp.dot(a, b, precision=p)
+    rng = np.random.default_rng(0)
+    for M, K, N in ((1600, 128, 128), (128, 1600, 128), (2048, 2048, 2048)):
+        x = jnp.asarray(rng.standard_normal((M, K)), jnp.float32)
+        w = jnp.asarray(rng.standard_normal((K, N)), jnp.float32)
+        exact = np.asarray(x, np.float64) @ np.asarray(w, np.float64)
+        reps = 3 if M * K * N > 1e9 else 20
+        f32 = np.asarray(jax.jit(variants["float32"])(x, w))
+        for name, f in variants.items():
+            loop = jax.jit(lambda a, b, f=f: lax.fori_loop(  # each product depends on the last
+                0, reps, lambda i, c: c + 1e-3 * f(a + 1e-30 * c[0, 0], b), jnp.zeros((M, N), jnp.float32)))
+            ms = _median_ms(lambda: loop(x, w).block_until_ready(), 10, 1) / reps
+            got = np.asarray(jax.jit(f)(x, w))
+            err = np.abs(got - exact).max() / np.abs(exact).max()
+            same = " (bitwise the float32 product)" if np.array_equal(got, f32) and name != "float32" else ""
+            print(f"({M}, {K}) x ({K}, {N}) {name:17s} {ms * 1e3:8.1f} us {2 * M * K * N / ms / 1e6:6.0f} "
+                  f"GFLOP/s  error {err:.1e}{same}")
+
+
+def bf16_step(args) -> None:
+    """The b16 train step (2 devices) with float32 dots against the same step with
+    bfloat16 dots (`_bf16_dots`, both modes), interleaved, medians of 9 (first call
+    dropped): what relaxing the matmul numerics would buy."""
+    import time
+
+    import numpy as np
+
+    steps = {}
+    for mode in ("none", "unbatched", "all"):
+        bm, js = _system()
+        if mode == "none":
+            steps[mode] = _train_call(bm, js, args.batch)[0]
+        else:
+            with _bf16_dots(mode):
+                steps[mode] = _train_call(bm, js, args.batch)[0]
+            assert "bf16[" in steps[mode].compiled.as_text()
+    times: dict = {m: [] for m in steps}
+    for _ in range(10):
+        for m, one in steps.items():
+            t = time.perf_counter()
+            one()
+            times[m].append(time.perf_counter() - t)
+    print(", ".join(f"{m} {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
+
+
+def _ffi_layer_norm():
+    """`layer_norm_ffi.cc` built with g++ and registered with XLA; a drop-in for
+    `adapt_jax.model.mlp.layer_norm_fn` (custom VJP, both passes in C++)."""
+    import ctypes
+
+    import jax
+    import numpy as np
+
+    from adapt_jax.model.mlp import LN_EPS
+
+    src = Path(__file__).with_name("layer_norm_ffi.cc")
+    lib = OUT / "adapt_ln.so"
+    OUT.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["g++", "-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
+                    "-w", f"-I{jax.ffi.include_dir()}", str(src), "-o", str(lib)], check=True)
+    so = ctypes.cdll.LoadLibrary(str(lib))
+    for name in ("AdaptLnForward", "AdaptLnBackward"):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
+
+    def forward(x, scale, bias):
+        rows = x.shape[:-1]
+        y, rstd = jax.ffi.ffi_call("AdaptLnForward", (jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                                      jax.ShapeDtypeStruct(rows, x.dtype)))(
+            x, scale, bias, eps=np.float32(LN_EPS))
+        return y, (x, rstd, scale)
+
+    def backward(res, dy):
+        x, rstd, scale = res
+        d = jax.ShapeDtypeStruct(scale.shape, x.dtype)
+        return tuple(jax.ffi.ffi_call("AdaptLnBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d))(
+            x, rstd, scale, dy))
+
+    fn = jax.custom_vjp(lambda x, scale, bias: forward(x, scale, bias)[0])
+    fn.defvjp(forward, backward)
+    return fn
+
+
+def ln_kernel(args) -> None:
+    """The train step at --batch with the model's LayerNorm against the C++ one
+    (`_ffi_layer_norm`), interleaved, medians of 9; first the two LayerNorms' values and
+    gradients on one (8, 200, 128) tensor. One device (run it under `taskset -c 0`), or
+    with --flat 2 devices, both steps with `train.flat_all_reduce`."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import functools
+
+    from adapt_jax import train
+    from adapt_jax.model import mlp
+
+    ffi_ln = _ffi_layer_norm()
+    rng = np.random.default_rng(0)
+    x, dy = (jnp.asarray(rng.standard_normal((8, 200, 128)), jnp.float32) for _ in range(2))
+    scale, bias = (jnp.asarray(rng.standard_normal(128), jnp.float32) for _ in range(2))
+    for name, f in (("model", mlp.layer_norm_fn), ("ffi", ffi_ln)):
+        y, vjp = jax.vjp(f, x, scale, bias)
+        if name == "model":
+            want = (y, *vjp(dy))
+        else:
+            errs = [float(jnp.abs(a - b).max() / jnp.abs(b).max()) for a, b in zip((y, *vjp(dy)), want)]
+            print("C++ vs model LayerNorm, max relative difference of y, dx, dscale, dbias:",
+                  ", ".join(f"{e:.1e}" for e in errs))
+    steps = {}
+    orig, orig_step = mlp.layer_norm_fn, train.make_train_step
+    if args.flat:  # the model under shard_map, so that each device runs its own custom calls
+        train.make_train_step = functools.partial(orig_step, flat_all_reduce=True)
+    for name in ("model", "ffi"):
+        mlp.layer_norm_fn = orig if name == "model" else ffi_ln
+        try:
+            bm, js = _system()
+            steps[name] = _train_call(bm, js, args.batch)[0]
+        finally:
+            mlp.layer_norm_fn = orig
+    train.make_train_step = orig_step
+    times: dict = {m: [] for m in steps}
+    for _ in range(10):
+        for m, one in steps.items():
+            t = time.perf_counter()
+            one()
+            times[m].append(time.perf_counter() - t)
+    print(f"batch {args.batch}, {jax.device_count()} device(s){', flat all-reduce' if args.flat else ''}: " +
+          ", ".join(f"{m} LayerNorm {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=("dots", "rates", "dot-trace", "latency", "step", "launch"))
+    ap.add_argument("probe", choices=("dots", "rates", "dot-trace", "latency", "step", "launch", "precision",
+                                     "bf16-step", "ln-kernel"))
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--top", type=int, default=12, help="dot-trace: shapes listed")
+    ap.add_argument("--flat", action="store_true", help="ln-kernel: 2 devices, train.flat_all_reduce")
     ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
     args = ap.parse_args()
-    if args.probe in ("dots", "step") and "JAX_COORDINATOR_ADDRESS" not in os.environ:
+    if (args.probe in ("dots", "step", "bf16-step") or args.flat) and "JAX_COORDINATOR_ADDRESS" not in os.environ:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_force_host_platform_device_count=2").strip()
     globals()[args.probe.replace("-", "_")](args)
