@@ -10,7 +10,7 @@
     python benchmark/probes/probes.py launch --batch 16          # 2 processes (jax.distributed), one core each
     python benchmark/probes/probes.py precision                  # bf16 (AMX) and float32 emulation vs float32
     python benchmark/probes/probes.py bf16-step --batch 16       # the step with bfloat16 dots
-    taskset -c 0 python benchmark/probes/probes.py ln-kernel --batch 8   # a C++ LayerNorm (jax.ffi)
+    taskset -c 0 python benchmark/probes/probes.py ln-kernel --batch 8 --trace  # a C++ LayerNorm (jax.ffi)
     python benchmark/probes/probes.py ln-kernel --batch 16 --flat        # the same on 2 devices
 
 Full-size model (the official config, adaptive head), the benchmark's workload padded to
@@ -111,22 +111,18 @@ def _parse_dots(hlo: str) -> list[dict]:
     return out
 
 
-def dot_trace(args) -> None:
-    """The train step at --batch on one device (run it under `taskset -c 0`): a profiler
-    trace's time per op that is or fuses a dot, grouped by the dot's shape, against its
-    FLOPs (the rate inside the program; compare `rates`)."""
+def _op_times(one, calls: int = 3) -> collections.Counter:
+    """ms per call of each XLA op (top-level trace events, summed over threads) over
+    `calls` calls of `one` after one untraced call."""
     import glob
     import tempfile
 
     import jax
 
-    bm, js = _system()
-    one, _ = _train_call(bm, js, args.batch)
-    dots_of = _op_dots(one.compiled.as_text())
     one()
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
-            for _ in range(3):
+            for _ in range(calls):
                 one()
         pd = jax.profiler.ProfileData.from_file(sorted(glob.glob(f"{d}/**/*.xplane.pb", recursive=True))[-1])
     op_ms: collections.Counter = collections.Counter()
@@ -137,8 +133,19 @@ def dot_trace(args) -> None:
             end = -1
             for e in sorted((e for e in line.events if "::" not in e.name), key=lambda e: e.start_ns):
                 if e.start_ns >= end:  # top-level events only
-                    op_ms[e.name] += e.duration_ns / 3 / 1e6
+                    op_ms[e.name] += e.duration_ns / calls / 1e6
                     end = e.start_ns + e.duration_ns
+    return op_ms
+
+
+def dot_trace(args) -> None:
+    """The train step at --batch on one device (run it under `taskset -c 0`): a profiler
+    trace's time per op that is or fuses a dot, grouped by the dot's shape, against its
+    FLOPs (the rate inside the program; compare `rates`)."""
+    bm, js = _system()
+    one, _ = _train_call(bm, js, args.batch)
+    dots_of = _op_dots(one.compiled.as_text())
+    op_ms = _op_times(one)
     shapes: dict = collections.defaultdict(lambda: [0.0, 0, 0])  # shape -> ms, flops, ops
     for name, ms in op_ms.items():
         for d in dots_of.get(name, ()):  # a fusion with several dots: its time split by FLOPs
@@ -453,6 +460,14 @@ def ln_kernel(args) -> None:
             times[m].append(time.perf_counter() - t)
     print(f"batch {args.batch}, {jax.device_count()} device(s){', flat all-reduce' if args.flat else ''}: " +
           ", ".join(f"{m} LayerNorm {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
+    if args.trace:  # op time per step from a profiler trace; the C++ LayerNorms are the custom calls
+        for m, one in steps.items():
+            op_ms = _op_times(one)
+            calls = {l.split(" = ")[0].split()[-1].lstrip("%") for l in one.compiled.as_text().splitlines()
+                     if " custom-call(" in l}
+            ln = sum(op_ms.get(name, 0.0) for name in calls)
+            print(f"{m} LayerNorm: {sum(op_ms.values()):.0f} ms of op time per step"
+                  + (f", {ln:.1f} ms of it in the {len(calls)} C++ LayerNorm calls" if m == "ffi" else ""))
 
 
 def main() -> None:
@@ -463,6 +478,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--top", type=int, default=12, help="dot-trace: shapes listed")
     ap.add_argument("--flat", action="store_true", help="ln-kernel: 2 devices, train.flat_all_reduce")
+    ap.add_argument("--trace", action="store_true", help="ln-kernel: also the op times from a trace")
     ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
     args = ap.parse_args()
     if (args.probe in ("dots", "step", "bf16-step") or args.flat) and "JAX_COORDINATOR_ADDRESS" not in os.environ:
