@@ -12,7 +12,7 @@
     python benchmark/probes/probes.py bf16-step --batch 16       # the step with bfloat16 dots
     taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --trace   # a C++ LayerNorm (jax.ffi)
     taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --kernels ln,attn,ln+attn --trace
-    python benchmark/probes/probes.py kernels --batch 16 --flat         # on 2 devices
+    python benchmark/probes/probes.py kernels --batch 64 --flat --kernels ln+attn --official-repo /tmp/official_adapt
 
 Full-size model (the official config, adaptive head), the benchmark's workload padded to
 A=40, L=200 for training. Each run prints medians; compare runs made one after another.
@@ -559,6 +559,15 @@ def kernels(args) -> None:
                 steps[variant] = _train_call(bm, js, args.batch)[0]
     finally:
         train.make_train_step = orig_step
+    if args.official_repo:  # the authors' model on the same scenes and weights, interleaved
+        import torch
+
+        torch.set_num_threads(2)
+        _, sd = bm.initial_weights(True, 0, False)  # the weights the JAX steps use
+        official = bm.OfficialSystem(Path(args.official_repo), sd, True, 1e-4)
+        scenes = bm.argoverse_like_scenes(np.random.default_rng(0), args.batch)
+        steps["official"] = official.train_call([official.put(scenes)])[0]
+        steps["official"]()
     times: dict = {m: [] for m in steps}
     for _ in range(10):
         for m, one in steps.items():
@@ -567,8 +576,14 @@ def kernels(args) -> None:
             times[m].append(time.perf_counter() - t)
     print(f"batch {args.batch}, {jax.device_count()} device(s){', flat all-reduce' if args.flat else ''}: " +
           ", ".join(f"{m} {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
+    if "official" in times:
+        off = np.median(times["official"][1:])
+        print("vs official: " + ", ".join(f"{m} {off / np.median(v[1:]):.2f}x" for m, v in times.items()
+                                          if m != "official"))
     if args.trace:
         for m, one in steps.items():
+            if m == "official":
+                continue
             op_ms = _op_times(one)
             calls = {l.split(" = ")[0].split()[-1].lstrip("%") for l in one.compiled.as_text().splitlines()
                      if " custom-call(" in l}
@@ -587,6 +602,7 @@ def main() -> None:
     ap.add_argument("--kernels", default="ln", help="kernels: the variants, e.g. ln,attn,ln+attn")
     ap.add_argument("--flat", action="store_true", help="kernels: 2 devices, train.flat_all_reduce")
     ap.add_argument("--trace", action="store_true", help="kernels: also the op times from a trace")
+    ap.add_argument("--official-repo", help="kernels: also time the official code's step (a checkout)")
     ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
     args = ap.parse_args()
     if (args.probe in ("dots", "step", "bf16-step") or args.flat) and "JAX_COORDINATOR_ADDRESS" not in os.environ:
