@@ -13,6 +13,7 @@
     taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --trace   # a C++ LayerNorm (jax.ffi)
     taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --kernels ln,attn,ln+attn --trace
     python benchmark/probes/probes.py kernels --batch 64 --flat --kernels ln+attn --official-repo /tmp/official_adapt
+    python benchmark/probes/probes.py kernels --kernels ln,attn,ln+attn --latency
 
 Full-size model (the official config, adaptive head), the benchmark's workload padded to
 A=40, L=200 for training. Each run prints medians; compare runs made one after another.
@@ -225,17 +226,22 @@ def rates(args) -> None:
           f"({gflop / tot['best'] * 1e3:.0f} GFLOP/s)")
 
 
-def latency(_args) -> None:
+def _latency_call(bm, js):
     """The benchmark's b1 prediction (20 agents, 150 lanes) from the scene dict: collate,
-    device_put, forward; medians of 60."""
+    device_put, forward."""
     import numpy as np
 
-    bm, js = _system()
     scene = bm.argoverse_like_scene(np.random.default_rng(1), 20, 150)
     batch = bm.make_batch([scene])
     fn, _ = js.predict_fn(js.put(batch))
     pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
-    ms = _median_ms(lambda: fn(js.put(bm.make_batch([scene], pad))), 60, 5)
+    return lambda: fn(js.put(bm.make_batch([scene], pad)))
+
+
+def latency(_args) -> None:
+    """`_latency_call`, medians of 60."""
+    bm, js = _system()
+    ms = _median_ms(_latency_call(bm, js), 60, 5)
     print(f"b1 latency {ms:.2f} ms on CPUs {sorted(os.sched_getaffinity(0))}")
 
 
@@ -548,6 +554,22 @@ def kernels(args) -> None:
         print(f"{variant} vs model, train mode, 2 scenes: loss {float(l1):.6f} vs {float(l0):.6f}, "
               f"largest gradient difference {diff:.1e} (largest gradient {scale:.1e})")
 
+    if args.latency:  # the b1 prediction per variant instead of the train step, medians of 60
+        calls = {}
+        for variant in variants:
+            with swapped(variant):
+                bm, js = _system()
+                calls[variant] = _latency_call(bm, js)
+                calls[variant]()
+        lat: dict = {m: [] for m in calls}
+        for _ in range(65):
+            for m, call in calls.items():
+                t = time.perf_counter()
+                call()
+                lat[m].append(time.perf_counter() - t)
+        print(f"b1 latency on CPUs {sorted(os.sched_getaffinity(0))}: " +
+              ", ".join(f"{m} {np.median(v[5:]) * 1e3:.2f} ms" for m, v in lat.items()))
+        return
     steps = {}
     orig_step = train.make_train_step
     if args.flat:
@@ -603,6 +625,7 @@ def main() -> None:
     ap.add_argument("--flat", action="store_true", help="kernels: 2 devices, train.flat_all_reduce")
     ap.add_argument("--trace", action="store_true", help="kernels: also the op times from a trace")
     ap.add_argument("--official-repo", help="kernels: also time the official code's step (a checkout)")
+    ap.add_argument("--latency", action="store_true", help="kernels: the b1 prediction instead of the step")
     ap.add_argument("--which", choices=("train_b16", "predict_b1"), default="train_b16")
     args = ap.parse_args()
     if (args.probe in ("dots", "step", "bf16-step") or args.flat) and "JAX_COORDINATOR_ADDRESS" not in os.environ:
