@@ -1,4 +1,5 @@
-"""Probes behind benchmark/NOTES.md's "Measured on 2026-12-14, third stop" section.
+"""Probes behind benchmark/NOTES.md's "Measured on 2026-12-14, third stop" and "fourth stop"
+sections.
 
     python benchmark/probes/probes.py dots                       # dot shapes of the b16 step and the b1 forward
     taskset -c 0 python benchmark/probes/probes.py rates --threads 1 --which train_b16
@@ -494,7 +495,9 @@ def kernels(args) -> None:
     masks) on 2 scenes against the model's. One device (run it under `taskset -c 0`), or
     with --flat 2 devices, every step with `train.flat_all_reduce` (the model under
     `jax.shard_map`, so that each device runs its own custom calls). --trace: the op time
-    per step and the custom calls' share, from a profiler trace."""
+    per step and the custom calls' share, from a profiler trace. --official-repo: the
+    official code's step on the same scenes and weights in the same rounds. --latency: the
+    b1 prediction (`_latency_call`) per variant instead of the step."""
     import contextlib
     import functools
     import time
