@@ -4,6 +4,7 @@
 // go through AVX-512 register blocks; the (Q, K) probabilities are never stored: the
 // backward pass recomputes them from the saved row max and sum. Head width 16. Probe code:
 // not part of the package.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>

@@ -2,6 +2,7 @@
 // probes.py ("ln-kernel"): one pass over the rows each way, the formulas of
 // adapt_jax/model/mlp.py (row sums in SIMD lanes, so the rounding differs from XLA's).
 // Probe code: not part of the package.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
