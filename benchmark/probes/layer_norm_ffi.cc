@@ -1,5 +1,5 @@
 // A fused LayerNorm forward and backward over rows of D floats, for the probe in
-// probes.py ("ln-kernel"): one pass over the rows each way, the formulas of
+// probes.py ("kernels"): one pass over the rows each way, the formulas of
 // adapt_jax/model/mlp.py (row sums in SIMD lanes, so the rounding differs from XLA's).
 // Probe code: not part of the package.
 #include <algorithm>
