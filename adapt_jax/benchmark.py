@@ -356,7 +356,7 @@ class JaxSystem:
     name = "jax"
 
     def __init__(self, variables: dict, multi_agent: bool, lr: float, compiler_options: Optional[dict],
-                 microbatch: Optional[int] = 16):
+                 microbatch: Optional[int] = 16, cpu_kernels: bool = False):
         import jax
         import optax
 
@@ -366,7 +366,7 @@ class JaxSystem:
         from adapt_jax.train import make_mesh
 
         self.jax = jax
-        self.config = official_config(multi_agent)
+        self.config = dataclasses.replace(official_config(multi_agent), cpu_kernels=cpu_kernels)
         self.model = ADAPT(self.config)
         self.params = variables["params"]
         self.multi_agent = multi_agent
@@ -434,6 +434,15 @@ class JaxSystem:
                 return merge_microbatches(jax.lax.map(apply, split_microbatches(batch, micro)))
 
             repl, data = self._sharding(devices)
+            if repl is not None and self.config.cpu_kernels:  # each device its rows (adapt_jax.kernels)
+                from jax.sharding import PartitionSpec as P
+
+                whole = forward
+
+                def forward(params, batch, pack):
+                    return jax.shard_map(lambda p, b: whole(p, b, pack and pack.per_device()), mesh=self.mesh,
+                                         in_specs=(P(), P("data")), out_specs=P("data"), check_vma=False)(params, batch)
+
             shard = {} if repl is None else dict(in_shardings=(repl, data))
             self._forwards[(devices, micro)] = jax.jit(forward, static_argnums=2, **shard)
         return self._forwards[(devices, micro)]
@@ -1151,6 +1160,12 @@ def _versions() -> dict[str, str]:
 SECTIONS = ("train", "predict", "scaling", "interaction", "profile")
 
 
+def _kernels_status() -> Optional[str]:
+    from adapt_jax import kernels
+
+    return kernels.status()
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="adapt-jax benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -1176,6 +1191,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--microbatch", type=int, default=None,
                     help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
                          "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")
+    ap.add_argument("--cpu-kernels", action="store_true",
+                    help="JAX with model.cpu_kernels: C++ LayerNorms and attention cores (adapt_jax.kernels)")
     ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
                     help="adaptive = multi-agent (default), static = single-agent")
     ap.add_argument("--seed", type=int, default=0)
@@ -1244,7 +1261,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     _log(f"sections {sections}, quick={args.quick}")
     variables, sd = initial_weights(multi, args.seed, use_torch)
     systems: dict[str, Any] = {"jax": JaxSystem(variables, multi, args.lr, plan.compiler_options,
-                                                microbatch=plan.jax_microbatch)}
+                                                microbatch=plan.jax_microbatch, cpu_kernels=args.cpu_kernels)}
     if use_torch:
         systems["torch"] = TorchSystem(sd, multi, args.lr)
     if args.official_repo is not None:
@@ -1272,6 +1289,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                   torch_threads=args.torch_threads if use_torch else None,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),
+                  cpu_kernels=args.cpu_kernels and _kernels_status() is None,
                   sections=list(sections),
                   note="wall-clock medians on a machine shared with other jobs: concurrent load "
                        "perturbs absolute numbers; ratios are taken in the same process"),

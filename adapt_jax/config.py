@@ -81,7 +81,8 @@ class TrainConfig:
     pack_vectors: bool = True  # subgraphs on real vectors only (same function, faster)
     microbatch_size: Optional[int] = None  # accumulate each step's gradient over slices of this many scenes
     # gradients all-reduced as one flat buffer (each device its own rows); none: when the
-    # devices span several processes, where gloo pays per array (see train.make_train_step)
+    # devices span several processes, where gloo pays per array, or with model.cpu_kernels
+    # (see train.make_train_step)
     flat_all_reduce: Optional[bool] = None
 
 

@@ -148,6 +148,12 @@ def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: b
 
     if mesh is None:
         return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
+    if model.config.cpu_kernels and mesh.devices.size > 1:  # each device its own rows (adapt_jax.kernels)
+        whole = step
+
+        def step(variables, batch: Batch, pack: Optional[PackBudget]):
+            return jax.shard_map(lambda v, b: whole(v, b, pack and pack.per_device()), mesh=mesh,
+                                 in_specs=(P(), P("data")), out_specs=P("data"), check_vma=False)(variables, batch)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data), out_shardings=repl),
                       mesh.devices.size, pack_vectors)

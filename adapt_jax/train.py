@@ -308,7 +308,8 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
     (`accumulated_value_and_grad`): with a fraction of the activation memory (faster on a
     CPU, where big temporaries are slow); the same loss and gradient up to float rounding
     when dropout is off (each microbatch draws its own dropout masks).
-    With `flat_all_reduce` (default: when the mesh spans several processes) each device
+    With `flat_all_reduce` (default: when the mesh spans several processes or the model uses
+    the C++ kernels, `model.cpu_kernels`) each device
     computes its rows' gradient and one flat buffer is all-reduced
     (`sharded_value_and_grad`; dropout masks then drawn per device); otherwise XLA
     partitions the whole-batch gradient and all-reduces each gradient array.
@@ -317,8 +318,9 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
     When the loss or the gradient norm is not finite the returned state is the input state
     unchanged (`finite` False): the caller stops, and nothing bad can be saved."""
 
-    if flat_all_reduce is None:
-        flat_all_reduce = mesh is not None and len({d.process_index for d in mesh.devices.flat}) > 1
+    if flat_all_reduce is None:  # C++ kernels run per device, under shard_map (adapt_jax.kernels)
+        flat_all_reduce = mesh is not None and (len({d.process_index for d in mesh.devices.flat}) > 1
+                                                or model.config.cpu_kernels)
     sharded = flat_all_reduce and mesh is not None and mesh.devices.size > 1
 
     def train_step(state: TrainState, batch: Batch, pack: Optional[PackBudget]):
@@ -330,7 +332,7 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
             return loss, (terms, loss_mask(batch, multi_agent).sum().astype(jnp.float32))
 
         if sharded:
-            local_pack = pack and PackBudget(*((1, n) for _, n in pack))  # one group per device
+            local_pack = pack and pack.per_device()
             (loss, terms), grads = sharded_value_and_grad(functools.partial(loss_fn, pack=local_pack), state.params,
                                                           batch, rng, mesh, microbatches)
         else:

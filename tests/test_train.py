@@ -140,13 +140,22 @@ _DEVICES_SCRIPT = textwrap.dedent("""
     # softmax cross-entropy gradients sum to 0 over the modes) gets float32 reduction-order
     # noise that Adam's m/sqrt(v) scales up to +-lr, in any two programs. SGD keeps the
     # parameters a faithful record of the gradients. The sharding is the same either way.
-    model, schedule = ADAPT(cfg.model), T.lr_schedule(cfg.train)
+    # One head of 16 features, so that the C++ kernels (model.cpu_kernels) apply too.
+    model_cfg = dataclasses.replace(cfg.model, num_heads=1)
+    model, schedule = ADAPT(model_cfg), T.lr_schedule(cfg.train)
     tx = optax.sgd(schedule)
-    # "4flat": each device its own rows in 2 microbatches, one flat gradient all-reduce
-    for name, n, kw in (("1", 1, {{}}), ("4", 4, {{}}), ("4flat", 4, dict(flat_all_reduce=True, microbatches=2))):
+    from adapt_jax import kernels
+    out["kernels"] = kernels.status()
+    # "4flat": each device its own rows in 2 microbatches, one flat gradient all-reduce;
+    # "4kern": the C++ kernels, which run per device (the flat step by default)
+    variants = [("1", 1, model, {{}}), ("4", 4, model, {{}}),
+                ("4flat", 4, model, dict(flat_all_reduce=True, microbatches=2))]
+    if out["kernels"] is None:
+        variants.append(("4kern", 4, ADAPT(dataclasses.replace(model_cfg, cpu_kernels=True)), {{}}))
+    for name, n, m_, kw in variants:
         mesh = T.make_mesh(jax.devices()[:n])
-        step_fn = T.make_train_step(model, tx, schedule, True, mesh, **kw)
-        state = T.init_state(model, tx, 0, mesh)
+        step_fn = T.make_train_step(m_, tx, schedule, True, mesh, **kw)
+        state = T.init_state(m_, tx, 0, mesh)
         put = T.batch_putter(mesh)
         losses, norms = [], []
         for b in batches:
@@ -163,19 +172,23 @@ _DEVICES_SCRIPT = textwrap.dedent("""
         np.savez(os.path.join({out!r}, f"params{{name}}.npz"),
                  *[np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))])
         out[name] = dict(losses=losses, norms=norms, step=int(state.step), all_reduces=shapes)
-    # prediction (`adapt-jax predict`'s step) sharded over the 4 devices vs on one
+    # prediction (`adapt-jax predict`'s step) sharded over the 4 devices vs on one, and with
+    # the C++ kernels on 4 devices (under shard_map)
     from adapt_jax.evaluate import make_predict_step
     variables = {{"params": jax.device_get(state.params)}}
     preds = {{}}
-    for n in (1, 4):
-        mesh = T.make_mesh(jax.devices()[:n])
-        step = make_predict_step(model, mesh)
+    runs = [(1, model), (4, model)] + ([("4kern", variants[-1][2])] if out["kernels"] is None else [])
+    for n, m_ in runs:
+        mesh = T.make_mesh(jax.devices()[:4 if n == "4kern" else n])
+        step = make_predict_step(m_, mesh)
         traj, probs = step(T.replicate(variables, mesh), T.batch_putter(mesh)(batches[0]),
                            pack=step.pack_for(batches[0]))
-        assert len(traj.sharding.device_set) == n
+        assert len(traj.sharding.device_set) == mesh.devices.size
         preds[n] = (np.asarray(traj), np.asarray(probs))
-    out["predict_traj_diff"] = float(np.abs(preds[4][0] - preds[1][0]).max())
-    out["predict_prob_diff"] = float(np.abs(preds[4][1] - preds[1][1]).max())
+    for n in preds:
+        if n != 1:
+            out[f"predict_traj_diff_{{n}}"] = float(np.abs(preds[n][0] - preds[1][0]).max())
+            out[f"predict_prob_diff_{{n}}"] = float(np.abs(preds[n][1] - preds[1][1]).max())
     out["predict_traj_scale"] = float(np.abs(preds[1][0]).max())
     try:
         T.check_batch_size(6, T.make_mesh())
@@ -197,7 +210,7 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     out = json.loads(line[len("RESULT "):])
     one = out["1"]
     p1 = np.load(tmp_path / "params1.npz")
-    for name in ("4", "4flat"):
+    for name in ("4", "4flat") + (("4kern",) if out["kernels"] is None else ()):
         four = out[name]
         assert one["step"] == four["step"] == 2
         np.testing.assert_allclose(four["losses"], one["losses"], rtol=1e-5, err_msg=name)
@@ -213,8 +226,12 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     assert flat.startswith("f32[") and flat.count(",") == 0, flat
     assert out["error"] is not None and "train.batch_size=6 is not divisible by the 4 devices" in out["error"]
     assert out["predict_traj_scale"] > 1.0
-    assert out["predict_traj_diff"] <= 1e-5 * out["predict_traj_scale"], out
-    assert out["predict_prob_diff"] <= 1e-6, out
+    for n in ("4",) + (("4kern",) if out["kernels"] is None else ()):  # else: test_kernels.py skips, saying why
+        assert out[f"predict_traj_diff_{n}"] <= 1e-5 * out["predict_traj_scale"], out
+        assert out[f"predict_prob_diff_{n}"] <= 1e-6, out
+    if out["kernels"] is None:
+        (flat,) = out["4kern"]["all_reduces"]  # the kernels' sharded step: one flat buffer
+        assert flat.startswith("f32[") and flat.count(",") == 0, flat
 
 
 def test_batch_size_must_divide_the_device_count():

@@ -9,6 +9,7 @@ vectors only (model/subgraph.py); the result is the same function as the dense c
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Callable, NamedTuple, Optional
 
 import flax.linen as nn
@@ -35,6 +36,9 @@ class ModelConfig:
     interaction_order: str = "iterative"  # | "sequential"
     subgraphs: str = "dual"  # | "shared": one polyline encoder for agents and lanes
     init: str = "torch"  # U(±1/sqrt(fan_in)) weights and biases as the official model | "flax" (lecun_normal, 0)
+    # subgraph and interaction LayerNorms and attention cores in C++ (adapt_jax.kernels): the
+    # same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++
+    cpu_kernels: bool = False
 
     def validate(self) -> "ModelConfig":
         choices = dict(head=("adaptive", "static"), interaction_order=("iterative", "sequential"),
@@ -44,6 +48,9 @@ class ModelConfig:
                 raise ValueError(f"model.{key} must be one of {allowed}, got {getattr(self, key)!r}")
         if self.hidden % self.num_heads:
             raise ValueError(f"model.hidden={self.hidden} is not divisible by num_heads={self.num_heads}")
+        if self.cpu_kernels and self.hidden // self.num_heads != 16:
+            raise ValueError(f"model.cpu_kernels needs heads of 16 features; hidden={self.hidden} / "
+                             f"num_heads={self.num_heads} = {self.hidden // self.num_heads}")
         return self
 
 
@@ -65,6 +72,10 @@ class PackBudget(NamedTuple):
         `microbatches` = the number of slices a train step accumulates gradients over."""
         return cls(pack_budget(batch.agent_vector_mask, groups, microbatches),
                    pack_budget(batch.lane_vector_mask, groups, microbatches))
+
+    def per_device(self) -> "PackBudget":
+        """The budget of one device's rows (one group), for code under `jax.shard_map`."""
+        return PackBudget(*((1, n) for _, n in self))
 
 
 _AUTO = object()
@@ -107,16 +118,28 @@ class PackedStep:
         return self.fn(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)
 
 
+def kernels_usable() -> bool:
+    """Whether `adapt_jax.kernels` can run here; if not, a warning says why (the model then
+    computes the same function in XLA)."""
+    from adapt_jax import kernels
+
+    reason = kernels.status()
+    if reason is not None:
+        warnings.warn(f"model.cpu_kernels: {reason}; running the model without them", stacklevel=2)
+    return reason is None
+
+
 class ADAPT(nn.Module):
     config: ModelConfig = ModelConfig()
 
     def setup(self):
         c = self.config.validate()
-        self.lane_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth)
+        cpp = c.cpu_kernels and kernels_usable()
+        self.lane_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth, cpp)
         if c.subgraphs == "dual":
-            self.agent_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth)
+            self.agent_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth, cpp)
         self.interaction_module = InteractionModule(c.hidden, c.num_heads, c.depth, c.dropout,
-                                                    c.interaction_order)
+                                                    c.interaction_order, cpp)
         self.trajectory_decoder = TrajectoryDecoder(c.head, c.num_modes, c.num_future,
                                                     c.stop_gradient, c.refinement)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from adapt_jax.model.dropout import Dropout
 from adapt_jax.model.mlp import MLP, layer_norm
@@ -24,6 +25,7 @@ class MultiHeadAttention(nn.Module):
     hidden: int = 128
     num_heads: int = 8
     dropout: float = 0.1
+    kernel: bool = False  # the core (scores ... values) in C++, `adapt_jax.kernels.attention_core`
 
     @nn.compact
     def __call__(self, q_in: jax.Array, kv_in: jax.Array, mask: jax.Array,
@@ -39,18 +41,49 @@ class MultiHeadAttention(nn.Module):
         q = heads(nn.Dense(self.hidden, name="query")(q_in))
         k = heads(nn.Dense(self.hidden, use_bias=False, name="key")(kv_in))
         v = heads(nn.Dense(self.hidden, name="value")(kv_in))
+        has_key = jnp.any(mask, axis=-1)  # (..., Q)
+        if self.kernel:
+            ctx = self._kernel_core(q, k, v, mask, deterministic)
+        else:
+            ctx = self._core(q, k, v, mask, has_key, deterministic)
+        ctx = ctx.reshape(*ctx.shape[:-2], self.hidden) * has_key[..., None]
+        return nn.Dense(self.hidden, name="last_projection")(ctx)
+
+    def _core(self, q, k, v, mask, has_key, deterministic):
+        """(..., Q, H, dh), (..., K, H, dh) x 2, (..., Q, K), (..., Q) -> (..., Q, H, dh)."""
+        dh = q.shape[-1]
         scores = jnp.einsum("...qhd,...khd->...hqk", q / jnp.sqrt(jnp.float32(dh)), k)
         m = mask[..., None, :, :].astype(scores.dtype)  # (..., 1, Q, K)
         scores = scores + (1.0 - m) * MASK_VALUE
         probs = jax.nn.softmax(scores, axis=-1)
         # Rows with a real key already have exact zeros at masked keys; rows without one are
         # zeroed on the context (..., Q, D) instead of on the (..., H, Q, K) probabilities.
-        has_key = jnp.any(mask, axis=-1)  # (..., Q)
         self.sow("intermediates", "attention", probs * has_key[..., None, :, None])
         probs = Dropout(self.dropout, name="dropout")(probs, deterministic)
-        ctx = jnp.einsum("...hqk,...khd->...qhd", probs, v)
-        ctx = ctx.reshape(*ctx.shape[:-2], self.hidden) * has_key[..., None]
-        return nn.Dense(self.hidden, name="last_projection")(ctx)
+        return jnp.einsum("...hqk,...khd->...qhd", probs, v)
+
+    def _kernel_core(self, q, k, v, mask, deterministic):
+        """`_core` in C++ with the same dropout masks (the key the Dropout module would
+        draw); the probabilities are not sown."""
+        from adapt_jax import kernels
+        from adapt_jax.model.dropout import hash_seeds
+
+        lead, (Q, H, dh), K = q.shape[:-3], q.shape[-3:], k.shape[-3]
+        N = int(np.prod(lead, dtype=np.int64))
+        train = not deterministic and self.dropout > 0.0
+        seeds = hash_seeds(_DropoutKey(name="dropout")()) if train else jnp.zeros((2,), jnp.uint32)
+        ctx = kernels.attention_core(q.reshape(N, Q, H, dh), k.reshape(N, K, H, dh), v.reshape(N, K, H, dh),
+                                     jnp.broadcast_to(mask, (*lead, Q, K)).reshape(N, Q, K), seeds,
+                                     float(self.dropout), train)
+        return ctx.reshape(*lead, Q, H, dh)
+
+
+class _DropoutKey(nn.Module):
+    """Named "dropout" in place of the Dropout module: its key from the "dropout" stream."""
+
+    @nn.compact
+    def __call__(self) -> jax.Array:
+        return self.make_rng("dropout")
 
 
 class AttentionBlock(nn.Module):
@@ -59,12 +92,13 @@ class AttentionBlock(nn.Module):
     hidden: int = 128
     num_heads: int = 8
     dropout: float = 0.1
+    kernels: bool = False  # C++ attention core and LayerNorms (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, query: jax.Array, key_value: jax.Array, mask: jax.Array,
                  deterministic: bool = True) -> jax.Array:
-        attn = MultiHeadAttention(self.hidden, self.num_heads, self.dropout,
+        attn = MultiHeadAttention(self.hidden, self.num_heads, self.dropout, self.kernels,
                                   name="multiheadattention")
-        query = layer_norm("norm1")(attn(query, key_value, mask, deterministic) + query)
-        ffn = MLP(self.hidden, name="ffn_layer")
-        return layer_norm("norm2")(ffn(query) + query)
+        query = layer_norm("norm1", self.kernels)(attn(query, key_value, mask, deterministic) + query)
+        ffn = MLP(self.hidden, kernels=self.kernels, name="ffn_layer")
+        return layer_norm("norm2", self.kernels)(ffn(query) + query)

@@ -33,12 +33,17 @@ def _fmix32(h: jax.Array) -> jax.Array:
     return h ^ (h >> 16)
 
 
+def hash_seeds(key: jax.Array) -> jax.Array:
+    """The two uint32 seeds of `hash_bits` (also the C++ attention kernel's)."""
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
 def hash_bits(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     """uint32 bits of `shape`, a deterministic function of `key` (a jax PRNG key)."""
     n = int(np.prod(shape, dtype=np.int64))
     if n >= 2**32:
         raise ValueError(f"hash_bits: {n} elements exceed the 32-bit counter")
-    seeds = jax.random.bits(key, (2,), jnp.uint32)
+    seeds = hash_seeds(key)
     index = jax.lax.iota(jnp.uint32, n).reshape(shape)
     return _fmix32(_fmix32(index * _PHI + seeds[0]) ^ seeds[1])
 

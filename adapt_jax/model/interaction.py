@@ -26,10 +26,11 @@ class InteractionModule(nn.Module):
     depth: int = 3
     dropout: float = 0.1
     order: str = "iterative"
+    kernels: bool = False  # C++ attention cores and LayerNorms (model.cpu_kernels)
 
     def setup(self):
         def blocks():
-            return [AttentionBlock(self.hidden, self.num_heads, self.dropout)
+            return [AttentionBlock(self.hidden, self.num_heads, self.dropout, self.kernels)
                     for _ in range(self.depth)]
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 

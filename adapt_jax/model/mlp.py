@@ -74,18 +74,25 @@ layer_norm_fn.defvjp(_ln_forward, _ln_bwd)
 class LayerNorm(nn.Module):
     """nn.LayerNorm(epsilon=1e-5, use_fast_variance=False) with the same parameters
     ("scale" ones, "bias" zeros) and a hand-fused backward pass (about 10 XLA passes
-    over the activations become 3; see benchmark/NOTES.md)."""
+    over the activations become 3; see benchmark/NOTES.md). `kernel`: the C++ LayerNorm
+    of `adapt_jax.kernels` instead (model.cpu_kernels)."""
+
+    kernel: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones_init(), (d,))
         bias = self.param("bias", nn.initializers.zeros_init(), (d,))
+        if self.kernel:
+            from adapt_jax import kernels
+
+            return kernels.layer_norm(x, scale, bias)
         return layer_norm_fn(x, scale, bias)
 
 
-def layer_norm(name: Optional[str] = None) -> LayerNorm:
-    return LayerNorm(name=name)
+def layer_norm(name: Optional[str] = None, kernel: bool = False) -> LayerNorm:
+    return LayerNorm(kernel, name=name)
 
 
 def _parts(x: Parts) -> tuple[Part, ...]:
@@ -119,10 +126,11 @@ class MLP(nn.Module):
     out_dim: int
     hidden_dim: Optional[int] = None
     residual: bool = False
+    kernels: bool = False  # its LayerNorm in C++ (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, x: Parts) -> jax.Array:  # (..., in) -> (..., out)
         parts = _parts(x)
         hidden = self.hidden_dim or sum(_width(p) for p in parts)
-        h = nn.relu(layer_norm("norm")(Linear(hidden, name="layer1")(parts)))
+        h = nn.relu(layer_norm("norm", self.kernels)(Linear(hidden, name="layer1")(parts)))
         return Linear(self.out_dim, name="layer2")((h, *parts) if self.residual else h)

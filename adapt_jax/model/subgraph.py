@@ -65,9 +65,10 @@ def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1)
 class PolylineSubgraph(nn.Module):
     hidden: int = 128
     depth: int = 3
+    kernels: bool = False  # C++ LayerNorms (model.cpu_kernels)
 
     def setup(self):
-        self.layers = [MLP(self.hidden // 2) for _ in range(self.depth)]
+        self.layers = [MLP(self.hidden // 2, kernels=self.kernels) for _ in range(self.depth)]
 
     def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None) -> jax.Array:
         """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden)."""

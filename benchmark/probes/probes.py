@@ -11,10 +11,9 @@ sections.
     python benchmark/probes/probes.py launch --batch 16          # 2 processes (jax.distributed), one core each
     python benchmark/probes/probes.py precision                  # bf16 (AMX) and float32 emulation vs float32
     python benchmark/probes/probes.py bf16-step --batch 16       # the step with bfloat16 dots
-    taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --trace   # a C++ LayerNorm (jax.ffi)
-    taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --kernels ln,attn,ln+attn --trace
-    python benchmark/probes/probes.py kernels --batch 64 --flat --kernels ln+attn --official-repo /tmp/official_adapt
-    python benchmark/probes/probes.py kernels --kernels ln,attn,ln+attn --latency
+    taskset -c 0 python benchmark/probes/probes.py kernels --batch 8 --trace   # model.cpu_kernels vs XLA
+    python benchmark/probes/probes.py kernels --batch 64 --flat --official-repo /tmp/official_adapt
+    python benchmark/probes/probes.py kernels --latency
 
 Full-size model (the official config, adaptive head), the benchmark's workload padded to
 A=40, L=200 for training. Each run prints medians; compare runs made one after another.
@@ -31,7 +30,6 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
-from typing import Sequence
 
 OUT = Path(os.environ.get("PROBE_DIR", "/tmp/adapt_probes"))
 PAD = dict(A=40, Va=19, L=200, Vl=9)
@@ -43,14 +41,14 @@ def _median_ms(call, n: int, warmup: int) -> float:
     return measure(call, n, warmup)["median_s"] * 1e3
 
 
-def _system(multi_process: bool = False):
+def _system(multi_process: bool = False, cpu_kernels: bool = False):
     import jax
 
     from adapt_jax import benchmark as bm
     from adapt_jax.train import batch_putter, make_mesh
 
     variables, _ = bm.initial_weights(True, 0, False)
-    js = bm.JaxSystem(variables, True, 1e-4, None, microbatch=16)
+    js = bm.JaxSystem(variables, True, 1e-4, None, microbatch=16, cpu_kernels=cpu_kernels)
     if multi_process:  # the benchmark's system is single-process: a global mesh, local rows
         js.mesh = make_mesh(jax.devices())
         js.devices = js.mesh.devices.size
@@ -384,121 +382,15 @@ def bf16_step(args) -> None:
     print(", ".join(f"{m} {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
 
 
-def _build(source: str, targets: Sequence[str], flags: Sequence[str] = ()) -> None:
-    """Compiles this folder's `source` with g++ into a shared library under OUT and
-    registers its `targets` (XLA FFI handlers) for the CPU."""
-    import ctypes
-
-    import jax
-
-    lib = OUT / (Path(source).stem + ".so")
-    OUT.mkdir(parents=True, exist_ok=True)
-    subprocess.run(["g++", "-O3", "-g", "-march=native", "-fopenmp-simd", *flags, "-std=c++17", "-shared", "-fPIC",
-                    "-w", f"-I{jax.ffi.include_dir()}", str(Path(__file__).with_name(source)), "-o", str(lib)],
-                   check=True)
-    so = ctypes.cdll.LoadLibrary(str(lib))
-    for name in targets:
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
-
-
-def _ffi_attention():
-    """`attention_ffi.cc` built (with -ffast-math: vectorized expf) and registered; a
-    subclass of the model's `MultiHeadAttention` (same parameters, same dropout key and
-    mask) whose score-softmax-dropout-value core is the C++ forward and backward."""
-    import flax.linen as nn
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from adapt_jax.model import attention
-
-    _build("attention_ffi.cc", ("AdaptAttnForward", "AdaptAttnBackward"), ("-ffast-math", "-mprefer-vector-width=512"))
-
-    def forward(q, k, v, mask, seeds, rate, train):
-        N, Q, H, _ = q.shape
-        stats = jax.ShapeDtypeStruct((N, H, Q), q.dtype)
-        ctx, m, l = jax.ffi.ffi_call("AdaptAttnForward", (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats))(
-            q, k, v, mask, seeds, rate=np.float32(rate), train=train)
-        return ctx, (q, k, v, mask, seeds, m, l)
-
-    def backward(rate, train, res, g):
-        q, k, v, mask, seeds, m, l = res
-        out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (q, k, v))
-        dq, dk, dv = jax.ffi.ffi_call("AdaptAttnBackward", out)(q, k, v, mask, seeds, m, l, g,
-                                                                  rate=np.float32(rate), train=train)
-        return dq, dk, dv, None, None
-
-    core = jax.custom_vjp(lambda q, k, v, mask, seeds, rate, train: forward(q, k, v, mask, seeds, rate, train)[0],
-                          nondiff_argnums=(5, 6))
-    core.defvjp(forward, backward)
-
-    class DropoutKey(nn.Module):  # named "dropout": the key the model's Dropout would draw
-        @nn.compact
-        def __call__(self):
-            return self.make_rng("dropout")
-
-    class KernelAttention(attention.MultiHeadAttention):
-        @nn.compact
-        def __call__(self, q_in, kv_in, mask, deterministic=True):
-            H, dh = self.num_heads, self.hidden // self.num_heads
-            if self.is_initializing() or self.has_variable("official", "key_bias"):
-                self.variable("official", "key_bias", jnp.zeros, (self.hidden,))
-            q = nn.Dense(self.hidden, name="query")(q_in)
-            k = nn.Dense(self.hidden, use_bias=False, name="key")(kv_in)
-            v = nn.Dense(self.hidden, name="value")(kv_in)
-            lead, Q, K = q.shape[:-2], q.shape[-2], k.shape[-2]
-            N = int(np.prod(lead, dtype=np.int64))
-            train = not deterministic and self.dropout > 0.0
-            seeds = (jax.random.bits(DropoutKey(name="dropout")(), (2,), jnp.uint32) if train
-                     else jnp.zeros((2,), jnp.uint32))
-            ctx = core(q.reshape(N, Q, H, dh), k.reshape(N, K, H, dh), v.reshape(N, K, H, dh),
-                       jnp.broadcast_to(mask, (*lead, Q, K)).reshape(N, Q, K), seeds, float(self.dropout), train)
-            ctx = ctx.reshape(*lead, Q, self.hidden) * jnp.any(mask, axis=-1)[..., None]
-            return nn.Dense(self.hidden, name="last_projection")(ctx)
-
-    return KernelAttention
-
-
-def _ffi_layer_norm():
-    """`layer_norm_ffi.cc` built with g++ and registered with XLA; a drop-in for
-    `adapt_jax.model.mlp.layer_norm_fn` (custom VJP, both passes in C++)."""
-    import jax
-    import numpy as np
-
-    from adapt_jax.model.mlp import LN_EPS
-
-    _build("layer_norm_ffi.cc", ("AdaptLnForward", "AdaptLnBackward"))
-
-    def forward(x, scale, bias):
-        rows = x.shape[:-1]
-        y, rstd = jax.ffi.ffi_call("AdaptLnForward", (jax.ShapeDtypeStruct(x.shape, x.dtype),
-                                                      jax.ShapeDtypeStruct(rows, x.dtype)))(
-            x, scale, bias, eps=np.float32(LN_EPS))
-        return y, (x, rstd, scale)
-
-    def backward(res, dy):
-        x, rstd, scale = res
-        d = jax.ShapeDtypeStruct(scale.shape, x.dtype)
-        return tuple(jax.ffi.ffi_call("AdaptLnBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d))(
-            x, rstd, scale, dy))
-
-    fn = jax.custom_vjp(lambda x, scale, bias: forward(x, scale, bias)[0])
-    fn.defvjp(forward, backward)
-    return fn
-
-
 def kernels(args) -> None:
-    """The train step at --batch with the C++ kernels swapped in (--kernels: `ln` for
-    `_ffi_layer_norm`, `attn` for `_ffi_attention`, `ln+attn` both) against the model as it
-    is, interleaved, medians of 9. First the LayerNorms' values and gradients on one
-    (8, 200, 128) tensor, and each variant's train-mode loss and gradient (same dropout
-    masks) on 2 scenes against the model's. One device (run it under `taskset -c 0`), or
-    with --flat 2 devices, every step with `train.flat_all_reduce` (the model under
-    `jax.shard_map`, so that each device runs its own custom calls). --trace: the op time
-    per step and the custom calls' share, from a profiler trace. --official-repo: the
-    official code's step on the same scenes and weights in the same rounds. --latency: the
-    b1 prediction (`_latency_call`) per variant instead of the step."""
-    import contextlib
+    """The train step at --batch with the model as it is against `model.cpu_kernels`
+    (adapt_jax.kernels: C++ LayerNorms and attention cores), interleaved, medians of 9;
+    first both variants' train-mode loss and gradient (same dropout masks) on 2 scenes. One
+    device (run it under `taskset -c 0`), or with --flat 2 devices, both steps with
+    `train.flat_all_reduce` (the kernels' steps use it anyway). --trace: the op time per
+    step and the custom calls' share, from a profiler trace. --official-repo: the official
+    code's step on the same scenes and weights in the same rounds. --latency: the b1
+    prediction (`_latency_call`) per variant instead of the step."""
     import functools
     import time
 
@@ -506,70 +398,43 @@ def kernels(args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
+    from adapt_jax import kernels as cpp
     from adapt_jax import train
     from adapt_jax.loss import adapt_loss
-    from adapt_jax.model import ADAPT, attention, mlp
 
-    ffi_ln = _ffi_layer_norm() if "ln" in args.kernels else None
-    ffi_attn = _ffi_attention() if "attn" in args.kernels else None
-    variants = ["model", *args.kernels.split(",")]
-
-    @contextlib.contextmanager
-    def swapped(variant: str):
-        saved = mlp.layer_norm_fn, attention.MultiHeadAttention
-        if "ln" in variant.split("+"):
-            mlp.layer_norm_fn = ffi_ln
-        if "attn" in variant.split("+"):
-            attention.MultiHeadAttention = ffi_attn
-        try:
-            yield
-        finally:
-            mlp.layer_norm_fn, attention.MultiHeadAttention = saved
-
-    if ffi_ln is not None:
-        rng = np.random.default_rng(0)
-        x, dy = (jnp.asarray(rng.standard_normal((8, 200, 128)), jnp.float32) for _ in range(2))
-        scale, bias = (jnp.asarray(rng.standard_normal(128), jnp.float32) for _ in range(2))
-        got, want = (jax.vjp(f, x, scale, bias) for f in (ffi_ln, mlp.layer_norm_fn))
-        errs = [float(jnp.abs(a - b).max() / jnp.abs(b).max())
-                for a, b in zip((got[0], *got[1](dy)), (want[0], *want[1](dy)))]
-        print("C++ vs model LayerNorm, max relative difference of y, dx, dscale, dbias:",
-              ", ".join(f"{e:.1e}" for e in errs))
-
-    bm, js = _system()
-    small = bm.make_batch(bm.argoverse_like_scenes(np.random.default_rng(1), 2), PAD)
+    if cpp.status() is not None:
+        sys.exit(f"kernels: {cpp.status()}")
+    variants = ("xla", "cpu_kernels")
+    systems = {v: _system(cpu_kernels=v == "cpu_kernels") for v in variants}
+    small = systems["xla"][0].make_batch(systems["xla"][0].argoverse_like_scenes(np.random.default_rng(1), 2), PAD)
     key = jax.random.PRNGKey(3)
     grads = {}
-    for variant in variants:
-        with swapped(variant):
-            model = ADAPT(js.config)
+    for v, (bm, js) in systems.items():
+        def loss(params, model=js.model):
+            out = model.apply({"params": params}, small, deterministic=False, rngs={"dropout": key})
+            return adapt_loss(out, small, True)[0]
 
-            def loss(params, model=model):
-                out = model.apply({"params": params}, small, deterministic=False, rngs={"dropout": key})
-                return adapt_loss(out, small, True)[0]
+        grads[v] = jax.jit(jax.value_and_grad(loss))(js.params)
+    (l0, g0), (l1, g1) = grads["xla"], grads["cpu_kernels"]
+    diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)))
+    scale = max(float(jnp.abs(b).max()) for b in jax.tree.leaves(g0))
+    print(f"cpu_kernels vs xla, train mode, 2 scenes: loss {float(l1):.6f} vs {float(l0):.6f}, "
+          f"largest gradient difference {diff:.1e} (largest gradient {scale:.1e})")
 
-            grads[variant] = jax.jit(jax.value_and_grad(loss))(js.params)
-    (l0, g0) = grads["model"]
-    for variant in variants[1:]:
-        l1, g1 = grads[variant]
-        diff = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)))
-        scale = max(float(jnp.abs(b).max()) for b in jax.tree.leaves(g0))
-        print(f"{variant} vs model, train mode, 2 scenes: loss {float(l1):.6f} vs {float(l0):.6f}, "
-              f"largest gradient difference {diff:.1e} (largest gradient {scale:.1e})")
-
-    if args.latency:  # the b1 prediction per variant instead of the train step, medians of 60
-        calls = {}
-        for variant in variants:
-            with swapped(variant):
-                bm, js = _system()
-                calls[variant] = _latency_call(bm, js)
-                calls[variant]()
-        lat: dict = {m: [] for m in calls}
-        for _ in range(65):
+    def rounds(calls: dict, n: int) -> dict:
+        times: dict = {m: [] for m in calls}
+        for _ in range(n):
             for m, call in calls.items():
                 t = time.perf_counter()
                 call()
-                lat[m].append(time.perf_counter() - t)
+                times[m].append(time.perf_counter() - t)
+        return times
+
+    if args.latency:  # the b1 prediction per variant instead of the train step, medians of 60
+        calls = {v: _latency_call(bm, js) for v, (bm, js) in systems.items()}
+        for call in calls.values():
+            call()
+        lat = rounds(calls, 65)
         print(f"b1 latency on CPUs {sorted(os.sched_getaffinity(0))}: " +
               ", ".join(f"{m} {np.median(v[5:]) * 1e3:.2f} ms" for m, v in lat.items()))
         return
@@ -578,27 +443,21 @@ def kernels(args) -> None:
     if args.flat:
         train.make_train_step = functools.partial(orig_step, flat_all_reduce=True)
     try:
-        for variant in variants:
-            with swapped(variant):
-                bm, js = _system()
-                steps[variant] = _train_call(bm, js, args.batch)[0]
+        for v, (bm, js) in systems.items():
+            steps[v] = _train_call(bm, js, args.batch)[0]
     finally:
         train.make_train_step = orig_step
     if args.official_repo:  # the authors' model on the same scenes and weights, interleaved
         import torch
 
         torch.set_num_threads(2)
+        bm = systems["xla"][0]
         _, sd = bm.initial_weights(True, 0, False)  # the weights the JAX steps use
         official = bm.OfficialSystem(Path(args.official_repo), sd, True, 1e-4)
         scenes = bm.argoverse_like_scenes(np.random.default_rng(0), args.batch)
         steps["official"] = official.train_call([official.put(scenes)])[0]
         steps["official"]()
-    times: dict = {m: [] for m in steps}
-    for _ in range(10):
-        for m, one in steps.items():
-            t = time.perf_counter()
-            one()
-            times[m].append(time.perf_counter() - t)
+    times = rounds(steps, 10)
     print(f"batch {args.batch}, {jax.device_count()} device(s){', flat all-reduce' if args.flat else ''}: " +
           ", ".join(f"{m} {np.median(v[1:]) * 1e3:.0f} ms" for m, v in times.items()))
     if "official" in times:
@@ -606,11 +465,9 @@ def kernels(args) -> None:
         print("vs official: " + ", ".join(f"{m} {off / np.median(v[1:]):.2f}x" for m, v in times.items()
                                           if m != "official"))
     if args.trace:
-        for m, one in steps.items():
-            if m == "official":
-                continue
-            op_ms = _op_times(one)
-            calls = {l.split(" = ")[0].split()[-1].lstrip("%") for l in one.compiled.as_text().splitlines()
+        for m in variants:
+            op_ms = _op_times(steps[m])
+            calls = {l.split(" = ")[0].split()[-1].lstrip("%") for l in steps[m].compiled.as_text().splitlines()
                      if " custom-call(" in l}
             print(f"{m}: {sum(op_ms.values()):.0f} ms of op time per step" + (
                 f", {sum(op_ms.get(c, 0.0) for c in calls):.1f} ms of it in its {len(calls)} C++ calls"
@@ -624,7 +481,6 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--top", type=int, default=12, help="dot-trace: shapes listed")
-    ap.add_argument("--kernels", default="ln", help="kernels: the variants, e.g. ln,attn,ln+attn")
     ap.add_argument("--flat", action="store_true", help="kernels: 2 devices, train.flat_all_reduce")
     ap.add_argument("--trace", action="store_true", help="kernels: also the op times from a trace")
     ap.add_argument("--official-repo", help="kernels: also time the official code's step (a checkout)")

@@ -1,0 +1,165 @@
+"""Optional C++ CPU kernels for the model's two most expensive non-matmul pieces, called
+from XLA through `jax.ffi` (`model.cpu_kernels=true`):
+
+- `layer_norm`: LayerNorm forward and backward, one pass over the rows each way, the
+  formulas of `adapt_jax.model.mlp.layer_norm_fn`;
+- `attention_core`: scores, additive key mask, softmax, the hashed dropout of
+  `adapt_jax.model.dropout` and probabilities times values, forward and backward, per head
+  in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities.
+
+Both compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
+and make the full-size batch-64 train step about 1.4× faster on this project's 2-core CPU
+(benchmark/NOTES.md). The sources are compiled with g++ on first use into a cache folder
+(`$ADAPT_KERNEL_CACHE`, default `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed
+by a hash of the sources, the flags and the jaxlib version, and written atomically.
+`status()` says why they cannot be used (no x86-64 Linux with AVX-512, no compiler, a failed
+build). Each device runs its own calls: a sharded train step uses `jax.shard_map`
+(`train.flat_all_reduce`); under XLA's automatic partitioning the calls' inputs are
+gathered and every device computes the whole batch.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import importlib.metadata
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+import jax
+import numpy as np
+
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
+         "-w")
+# source -> (its extra flags, its XLA FFI handlers). -ffast-math gives the attention kernel
+# libmvec's vector expf (it clamps the argument itself); LayerNorm keeps IEEE rounding.
+SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward")),
+           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward"))}
+HEAD_WIDTH = 16  # the attention kernel's head width (hidden / num_heads)
+LN_EPS = 1e-5  # torch's LayerNorm default, as adapt_jax.model.mlp
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("ADAPT_KERNEL_CACHE"):
+        return Path(os.environ["ADAPT_KERNEL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "adapt_jax"
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+@functools.lru_cache(maxsize=None)
+def status() -> Optional[str]:
+    """None once the kernels are built and registered with XLA (first call only), else why
+    they cannot be used."""
+    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+        return f"the C++ kernels need x86-64 Linux, not {platform.system()} {platform.machine()}"
+    if not {"avx512f", "avx512bw", "avx512dq", "avx512vl"} <= _cpu_flags():
+        return "the C++ kernels need a CPU with AVX-512 (no avx512f in /proc/cpuinfo)"
+    cxx = os.environ.get("CXX") or shutil.which("g++")
+    if not cxx:
+        return "the C++ kernels need a C++ compiler: no g++ on PATH (or set CXX)"
+    for source, (extra, targets) in SOURCES.items():
+        lib = _build(cxx, source, extra)
+        if isinstance(lib, str):
+            return lib
+        so = ctypes.cdll.LoadLibrary(str(lib))
+        for name in targets:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(so, name)), platform="cpu")
+    return None
+
+
+def _build(cxx: str, source: str, extra: tuple[str, ...]):
+    """The shared library of `source` in the cache (built when missing) -> its path, or
+    the reason it could not be built."""
+    path = Path(__file__).with_name(source)
+    flags = (*FLAGS, *extra, f"-I{jax.ffi.include_dir()}")
+    key = hashlib.sha256(path.read_bytes())
+    key.update(" ".join((cxx, *flags, importlib.metadata.version("jaxlib"))).encode())
+    lib = _cache_dir() / f"{path.stem}-{key.hexdigest()[:16]}.so"
+    if lib.exists():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run([cxx, *flags, str(path), "-o", tmp], capture_output=True, text=True)
+        if done.returncode != 0:
+            err = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+            return f"building {path.name} with {cxx} failed: {err}"
+        os.replace(tmp, lib)  # atomic: a concurrent build writes the same bytes
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+# --------------------------------------------------------------------------- LayerNorm
+
+
+def _ln_forward(x, scale, bias):
+    y, rstd = jax.ffi.ffi_call("AdaptLnForward", (jax.ShapeDtypeStruct(x.shape, x.dtype),
+                                                  jax.ShapeDtypeStruct(x.shape[:-1], x.dtype)))(
+        x, scale, bias, eps=np.float32(LN_EPS))
+    return y, (x, rstd, scale)
+
+
+def _ln_backward(res, dy):
+    x, rstd, scale = res
+    d = jax.ShapeDtypeStruct(scale.shape, x.dtype)
+    return tuple(jax.ffi.ffi_call("AdaptLnBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d))(
+        x, rstd, scale, dy))
+
+
+@jax.custom_vjp
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """`adapt_jax.model.mlp.layer_norm_fn` in C++: x (..., D), scale and bias (D,)."""
+    return _ln_forward(x, scale, bias)[0]
+
+
+layer_norm.defvjp(_ln_forward, _ln_backward)
+
+
+# --------------------------------------------------------------------------- attention
+
+
+def _attn_forward(q, k, v, mask, seeds, rate, train):
+    N, Q, H, _ = q.shape
+    stats = jax.ShapeDtypeStruct((N, H, Q), q.dtype)
+    ctx, row_max, row_sum = jax.ffi.ffi_call(
+        "AdaptAttnForward", (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats))(
+        q, k, v, mask, seeds, rate=np.float32(rate), train=bool(train))
+    return ctx, (q, k, v, mask, seeds, row_max, row_sum)
+
+
+def _attn_backward(rate, train, res, g):
+    q, k, v, mask, seeds, row_max, row_sum = res
+    out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (q, k, v))
+    dq, dk, dv = jax.ffi.ffi_call("AdaptAttnBackward", out)(q, k, v, mask, seeds, row_max, row_sum, g,
+                                                              rate=np.float32(rate), train=bool(train))
+    return dq, dk, dv, None, None
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def attention_core(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, seeds: jax.Array,
+                   rate: float, train: bool) -> jax.Array:
+    """softmax(q kᵀ / √16 + (1 − mask)·(−10000)) with hashed dropout (`rate`, when `train`),
+    times v: q (N, Q, H, 16), k and v (N, K, H, 16), mask (N, Q, K) bool, seeds (2,) uint32
+    (`adapt_jax.model.dropout.hash_bits`'s) -> (N, Q, H, 16)."""
+    return _attn_forward(q, k, v, mask, seeds, rate, train)[0]
+
+
+attention_core.defvjp(_attn_forward, _attn_backward)

@@ -1,0 +1,117 @@
+"""The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
+LayerNorm, the attention core with its hashed dropout, and the whole model, values and
+gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
+rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
+gradients 1e-4 of the largest, as the torch parity tests."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from adapt_jax import kernels
+from adapt_jax.loss import adapt_loss
+from adapt_jax.model import ADAPT, ModelConfig
+from adapt_jax.model.attention import MultiHeadAttention
+from adapt_jax.model.mlp import layer_norm_fn
+from scenes import random_batch
+
+pytestmark = pytest.mark.skipif(kernels.status() is not None, reason=f"{kernels.status()}")
+
+SMALL = ModelConfig(hidden=32, num_heads=2, depth=1, subgraph_depth=2, head="adaptive")
+
+
+def _close(got, want, rel=1e-5):
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        g, w = np.asarray(g), np.asarray(w)
+        assert g.shape == w.shape
+        assert np.abs(g - w).max() <= rel * max(np.abs(w).max(), 1e-6), (np.abs(g - w).max(), np.abs(w).max())
+
+
+@pytest.mark.parametrize("shape", [(8, 200, 128), (3000, 64), (5, 7, 133), (1, 12)])
+def test_layer_norm_kernel_matches_the_model_layer_norm(shape):
+    rng = np.random.default_rng(0)
+    x, dy = (jnp.asarray(3.0 * rng.standard_normal(shape) + 1.0, jnp.float32) for _ in range(2))
+    scale, bias = (jnp.asarray(rng.standard_normal(shape[-1]), jnp.float32) for _ in range(2))
+    y, vjp = jax.vjp(kernels.layer_norm, x, scale, bias)
+    y0, vjp0 = jax.vjp(layer_norm_fn, x, scale, bias)
+    _close((y, *vjp(dy)), (y0, *vjp0(dy)))
+    _close(jax.jit(kernels.layer_norm)(x, scale, bias), y0)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_attention_kernel_matches_flax_attention_with_the_same_dropout(deterministic):
+    # leading dims (2, 3); 10 queries (not a multiple of the kernel's 4-row tile), 37 keys
+    # (not a multiple of 16); a query row with no real key and a scene with none at all
+    rng = np.random.default_rng(1)
+    q_in = jnp.asarray(rng.standard_normal((2, 3, 10, 32)), jnp.float32)
+    kv_in = jnp.asarray(rng.standard_normal((2, 3, 37, 32)), jnp.float32)
+    mask = rng.random((2, 3, 10, 37)) < 0.6
+    mask[0, 1, 4] = False
+    mask[1, 2] = False
+    mask = jnp.asarray(mask)
+    flax_attn = MultiHeadAttention(32, 2, dropout=0.3)
+    cpp_attn = MultiHeadAttention(32, 2, dropout=0.3, kernel=True)
+    variables = flax_attn.init(jax.random.PRNGKey(0), q_in, kv_in, mask)
+    rngs = {"dropout": jax.random.PRNGKey(5)}
+
+    def value_and_grads(module):
+        def loss(params, q_in, kv_in):
+            out = module.apply({**variables, "params": params}, q_in, kv_in, mask, deterministic, rngs=rngs)
+            return (out * jnp.linspace(-1.0, 1.0, out.size).reshape(out.shape)).sum(), out
+
+        (_, out), grads = jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True)(
+            variables["params"], q_in, kv_in)
+        return out, grads
+
+    out, grads = jax.jit(lambda: value_and_grads(cpp_attn))()
+    out0, grads0 = jax.jit(lambda: value_and_grads(flax_attn))()
+    assert float(jnp.abs(out0).max()) > 0.1
+    _close(out, out0)
+    _close(grads, grads0)
+    assert float(jnp.abs(out[1, 2]).max()) == 0.0  # no real key: no context, as the flax code
+    if not deterministic:  # the dropout did something, the same in both
+        out_eval = cpp_attn.apply(variables, q_in, kv_in, mask, True)
+        assert float(jnp.abs(out_eval - out).max()) > 1e-3
+
+
+def test_model_with_cpu_kernels_computes_the_same_function():
+    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20)], pad=(2, 1, 3, 1))
+    plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
+    variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)
+    rngs = {"dropout": jax.random.PRNGKey(3)}
+
+    def value_and_grad(model):
+        def loss(params):
+            out = model.apply({"params": params}, batch, deterministic=False, rngs=rngs)
+            return adapt_loss(out, batch, True)[0]
+
+        return jax.jit(jax.value_and_grad(loss))(variables["params"])
+
+    (l1, g1), (l0, g0) = value_and_grad(cpp), value_and_grad(plain)
+    assert abs(float(l1) - float(l0)) <= 1e-5 * abs(float(l0))
+    scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
+    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
+    t1 = jax.jit(cpp.apply)(variables, batch).trajectories
+    t0 = jax.jit(plain.apply)(variables, batch).trajectories
+    mask = np.asarray(batch.agent_mask)
+    assert np.abs(np.asarray(t1) - np.asarray(t0))[mask].max() <= 1e-4
+
+
+def test_cpu_kernels_need_heads_of_16():
+    with pytest.raises(ValueError, match="cpu_kernels needs heads of 16 features"):
+        dataclasses.replace(SMALL, num_heads=4, cpu_kernels=True).validate()
+
+
+def test_the_build_is_cached_by_content(tmp_path, monkeypatch):
+    monkeypatch.setenv("ADAPT_KERNEL_CACHE", str(tmp_path))
+    cxx = kernels.shutil.which("g++")
+    first = kernels._build(cxx, "layer_norm.cc", ())
+    assert first.exists() and first.parent == tmp_path and first.name.startswith("layer_norm-")
+    mtime = first.stat().st_mtime_ns
+    assert kernels._build(cxx, "layer_norm.cc", ()) == first and first.stat().st_mtime_ns == mtime
+    assert kernels._build(cxx, "layer_norm.cc", ("-DUNUSED",)) != first  # other flags, another file
+    assert len(list(tmp_path.iterdir())) == 2  # no temporary file left behind
