@@ -78,12 +78,15 @@ def run_model(model_cfg, variables: dict, batch: "Batch") -> tuple[Any, dict[str
 @functools.lru_cache(maxsize=8)
 def _apply_fn(model_cfg):
     """The jitted forward pass with intermediates (one compilation per config and shape,
-    instead of one per operation)."""
+    instead of one per operation); without the C++ kernels, which do not sow the attention
+    probabilities (the same function otherwise)."""
+    import dataclasses
+
     import jax
 
     from adapt_jax.model.adapt import ADAPT
 
-    model = ADAPT(model_cfg)
+    model = ADAPT(dataclasses.replace(model_cfg, cpu_kernels=False))
     return jax.jit(lambda params, batch: model.apply({"params": params}, batch, deterministic=True,
                                                      mutable=["intermediates"]))
 

@@ -101,6 +101,13 @@ def test_model_with_cpu_kernels_computes_the_same_function():
     assert np.abs(np.asarray(t1) - np.asarray(t0))[mask].max() <= 1e-4
 
 
+def test_loading_the_kernels_keeps_subnormal_floats():
+    # a library linked with -ffast-math's crtfastmath would set flush-to-zero for the process
+    assert kernels.status() is None
+    tiny = np.float64(5e-324)
+    assert tiny * np.float64(1.0) > 0.0 and np.float32(1e-45) * np.float32(1.0) > 0.0
+
+
 def test_cpu_kernels_need_heads_of_16():
     with pytest.raises(ValueError, match="cpu_kernels needs heads of 16 features"):
         dataclasses.replace(SMALL, num_heads=4, cpu_kernels=True).validate()

@@ -34,14 +34,15 @@ from typing import Optional
 import jax
 import numpy as np
 
-FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC",
-         "-w")
-# source -> (its extra flags, its XLA FFI handlers). -ffast-math gives the attention kernel
-# libmvec's vector expf (it clamps the argument itself); LayerNorm keeps IEEE rounding.
+from adapt_jax.model.mlp import LN_EPS
+
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-std=c++17", "-fPIC", "-w")
+# source -> (its extra compile flags, its XLA FFI handlers). -ffast-math gives the attention
+# kernel libmvec's vector expf (it clamps the argument itself); the link step goes without
+# it, so that crtfastmath, whose load would flush subnormals to zero in the whole process,
+# is not linked in. LayerNorm keeps IEEE rounding.
 SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward")),
            "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward"))}
-HEAD_WIDTH = 16  # the attention kernel's head width (hidden / num_heads)
-LN_EPS = 1e-5  # torch's LayerNorm default, as adapt_jax.model.mlp
 
 
 def _cache_dir() -> Path:
@@ -73,7 +74,10 @@ def status() -> Optional[str]:
     if not cxx:
         return "the C++ kernels need a C++ compiler: no g++ on PATH (or set CXX)"
     for source, (extra, targets) in SOURCES.items():
-        lib = _build(cxx, source, extra)
+        try:
+            lib = _build(cxx, source, extra)
+        except OSError as e:  # e.g. an unwritable cache folder
+            return f"building the C++ kernels failed: {e}"
         if isinstance(lib, str):
             return lib
         so = ctypes.cdll.LoadLibrary(str(lib))
@@ -88,22 +92,20 @@ def _build(cxx: str, source: str, extra: tuple[str, ...]):
     path = Path(__file__).with_name(source)
     flags = (*FLAGS, *extra, f"-I{jax.ffi.include_dir()}")
     key = hashlib.sha256(path.read_bytes())
-    key.update(" ".join((cxx, *flags, importlib.metadata.version("jaxlib"))).encode())
+    # -march=native: the CPU's features are part of what was built
+    key.update(" ".join((cxx, *flags, importlib.metadata.version("jaxlib"), *sorted(_cpu_flags()))).encode())
     lib = _cache_dir() / f"{path.stem}-{key.hexdigest()[:16]}.so"
     if lib.exists():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
-    os.close(fd)
-    try:
-        done = subprocess.run([cxx, *flags, str(path), "-o", tmp], capture_output=True, text=True)
-        if done.returncode != 0:
-            err = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-            return f"building {path.name} with {cxx} failed: {err}"
-        os.replace(tmp, lib)  # atomic: a concurrent build writes the same bytes
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        obj, so = Path(tmp) / "k.o", Path(tmp) / "k.so"
+        for cmd in ([cxx, *flags, "-c", str(path), "-o", str(obj)], [cxx, "-shared", str(obj), "-o", str(so)]):
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                err = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+                return f"building {path.name} with {cxx} failed: {err}"
+        os.replace(so, lib)  # atomic: a concurrent build writes the same bytes
     return lib
 
 
