@@ -1,7 +1,6 @@
-// A fused LayerNorm forward and backward over rows of D floats, for the probe in
-// probes.py ("kernels"): one pass over the rows each way, the formulas of
+// A fused LayerNorm forward and backward over rows of D floats (model.cpu_kernels, loaded by
+// adapt_jax/kernels/__init__.py): one pass over the rows each way, the formulas of
 // adapt_jax/model/mlp.py (row sums in SIMD lanes, so the rounding differs from XLA's).
-// Probe code: not part of the package.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
