@@ -42,6 +42,21 @@ def test_layer_norm_kernel_matches_the_model_layer_norm(shape):
     _close(jax.jit(kernels.layer_norm)(x, scale, bias), y0)
 
 
+@pytest.mark.parametrize("x_shape, out", [((1280, 128), 128), ((7, 5), 3), ((3, 40, 133), 1596), ((2, 9, 64), 17)])
+def test_matmul_kernel_weight_gradient_matches_xla(x_shape, out):
+    # column counts off the kernel's 64-wide blocks and row counts off its 4-row blocks
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal(x_shape), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((x_shape[-1], out)), jnp.float32)
+    g = jnp.asarray(rng.standard_normal((*x_shape[:-1], out)), jnp.float32)
+    y, vjp = jax.vjp(kernels.matmul, x, w)
+    y0, vjp0 = jax.vjp(jnp.matmul, x, w)
+    _close((y, *vjp(g)), (y0, *vjp0(g)))
+    x2, g2 = (np.asarray(a, np.float64).reshape(-1, a.shape[-1]) for a in (x, g))
+    want = x2.T @ g2
+    _close(jax.jit(lambda x, g: jax.vjp(kernels.matmul, x, w)[1](g)[1])(x, g), want)
+
+
 @pytest.mark.parametrize("deterministic", [True, False])
 def test_attention_kernel_matches_flax_attention_with_the_same_dropout(deterministic):
     # leading dims (2, 3); 10 queries (not a multiple of the kernel's 4-row tile), 37 keys

@@ -1,14 +1,17 @@
-"""Optional C++ CPU kernels for the model's two most expensive non-matmul pieces, called
-from XLA through `jax.ffi` (`model.cpu_kernels=true`):
+"""Optional C++ CPU kernels for the pieces of the model XLA-CPU runs slowest, called from
+XLA through `jax.ffi` (`model.cpu_kernels=true`):
 
 - `layer_norm`: LayerNorm forward and backward, one pass over the rows each way, the
   formulas of `adapt_jax.model.mlp.layer_norm_fn`;
 - `attention_core`: scores, additive key mask, softmax, the hashed dropout of
   `adapt_jax.model.dropout` and probabilities times values, forward and backward, per head
-  in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities.
+  in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities, and
+  only over the keys and queries of each scene that the mask lets meet;
+- `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
+  AVX-512 register blocks (XLA runs that transposed product at about half its rate).
 
-Both compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
-and make the full-size batch-64 train step about 1.4× faster on this project's 2-core CPU
+They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
+and make the full-size batch-64 train step about 2× faster on this project's 2-core CPU
 (benchmark/NOTES.md). The sources are compiled with g++ on first use into a cache folder
 (`$ADAPT_KERNEL_CACHE`, default `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed
 by a hash of the sources, the flags and the jaxlib version, and written atomically.
@@ -42,7 +45,8 @@ FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "
 # it, so that crtfastmath, whose load would flush subnormals to zero in the whole process,
 # is not linked in. LayerNorm keeps IEEE rounding.
 SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward")),
-           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward"))}
+           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward")),
+           "weight_grad.cc": ((), ("AdaptWeightGrad",))}
 
 
 def _cache_dir() -> Path:
@@ -109,21 +113,27 @@ def _build(cxx: str, source: str, extra: tuple[str, ...]):
     return lib
 
 
+def _ffi_call(target: str, result, *args, **attrs):
+    """jax.ffi.ffi_call(target, result)(*args, **attrs), once the kernels are registered."""
+    reason = status()
+    if reason is not None:
+        raise RuntimeError(f"adapt_jax.kernels: {reason}")
+    return jax.ffi.ffi_call(target, result)(*args, **attrs)
+
+
 # --------------------------------------------------------------------------- LayerNorm
 
 
 def _ln_forward(x, scale, bias):
-    y, rstd = jax.ffi.ffi_call("AdaptLnForward", (jax.ShapeDtypeStruct(x.shape, x.dtype),
-                                                  jax.ShapeDtypeStruct(x.shape[:-1], x.dtype)))(
-        x, scale, bias, eps=np.float32(LN_EPS))
+    out = (jax.ShapeDtypeStruct(x.shape, x.dtype), jax.ShapeDtypeStruct(x.shape[:-1], x.dtype))
+    y, rstd = _ffi_call("AdaptLnForward", out, x, scale, bias, eps=np.float32(LN_EPS))
     return y, (x, rstd, scale)
 
 
 def _ln_backward(res, dy):
     x, rstd, scale = res
     d = jax.ShapeDtypeStruct(scale.shape, x.dtype)
-    return tuple(jax.ffi.ffi_call("AdaptLnBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d))(
-        x, rstd, scale, dy))
+    return tuple(_ffi_call("AdaptLnBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d), x, rstd, scale, dy))
 
 
 @jax.custom_vjp
@@ -141,17 +151,17 @@ layer_norm.defvjp(_ln_forward, _ln_backward)
 def _attn_forward(q, k, v, mask, seeds, rate, train):
     N, Q, H, _ = q.shape
     stats = jax.ShapeDtypeStruct((N, H, Q), q.dtype)
-    ctx, row_max, row_sum = jax.ffi.ffi_call(
-        "AdaptAttnForward", (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats))(
-        q, k, v, mask, seeds, rate=np.float32(rate), train=bool(train))
+    out = (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats)
+    ctx, row_max, row_sum = _ffi_call("AdaptAttnForward", out, q, k, v, mask, seeds,
+                                      rate=np.float32(rate), train=bool(train))
     return ctx, (q, k, v, mask, seeds, row_max, row_sum)
 
 
 def _attn_backward(rate, train, res, g):
     q, k, v, mask, seeds, row_max, row_sum = res
     out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (q, k, v))
-    dq, dk, dv = jax.ffi.ffi_call("AdaptAttnBackward", out)(q, k, v, mask, seeds, row_max, row_sum, g,
-                                                              rate=np.float32(rate), train=bool(train))
+    dq, dk, dv = _ffi_call("AdaptAttnBackward", out, q, k, v, mask, seeds, row_max, row_sum, g,
+                           rate=np.float32(rate), train=bool(train))
     return dq, dk, dv, None, None
 
 
@@ -160,8 +170,37 @@ def attention_core(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, se
                    rate: float, train: bool) -> jax.Array:
     """softmax(q kᵀ / √16 + (1 − mask)·(−10000)) with hashed dropout (`rate`, when `train`),
     times v: q (N, Q, H, 16), k and v (N, K, H, 16), mask (N, Q, K) bool, seeds (2,) uint32
-    (`adapt_jax.model.dropout.hash_bits`'s) -> (N, Q, H, 16)."""
+    (`adapt_jax.model.dropout.hash_bits`'s) -> (N, Q, H, 16). A query row without any
+    real key gets 0 (the model zeroes those rows anyway)."""
     return _attn_forward(q, k, v, mask, seeds, rate, train)[0]
 
 
 attention_core.defvjp(_attn_forward, _attn_backward)
+
+
+# --------------------------------------------------------------------------- dense layers
+
+
+def _weight_grad(x, g):
+    """xᵀ g over all leading axes: x (..., I), g (..., O) -> (I, O)."""
+    x2, g2 = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
+    return _ffi_call("AdaptWeightGrad", jax.ShapeDtypeStruct((x.shape[-1], g.shape[-1]), x.dtype), x2, g2)
+
+
+def _matmul_forward(x, w):
+    return x @ w, (x, w)
+
+
+def _matmul_backward(res, g):
+    x, w = res
+    return g @ w.T, _weight_grad(x, g)
+
+
+@jax.custom_vjp
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x @ w, x (..., I), w (I, O), whose weight gradient xᵀ g is computed in C++ (XLA's
+    product and input gradient are kept)."""
+    return x @ w
+
+
+matmul.defvjp(_matmul_forward, _matmul_backward)

@@ -112,23 +112,22 @@ inline void add_outer(const float* __restrict w, int64_t Kp, const __m512* x, in
   }
 }
 
-// Softmax probabilities of R score rows in place (keys j >= K are padding: probability 0);
-// the row max and sum go to m[r], l[r] (given = true: use those instead).
+// Softmax probabilities of R score rows in place, after adding their mask rows (bias, the
+// model's (1 - mask) * -10000 on the scene's keys, -3e38 on the padding to Kp). The row max
+// and sum go to m[r], l[r] (given = true: use those instead).
 template <int R>
-inline void softmax_rows(float* __restrict s, const bool* __restrict mrows, int64_t K, int64_t Kp, float* m,
-                         float* l, bool given) {
+inline void softmax_rows(float* __restrict s, const float* __restrict bias, int64_t Kp, float* m, float* l,
+                         bool given) {
   for (int r = 0; r < R; ++r) {
     float* x = s + r * Kp;
-    const uint8_t* __restrict m8 = reinterpret_cast<const uint8_t*>(mrows + r * K);
-#pragma omp simd
-    for (int64_t j = 0; j < K; ++j) x[j] += (1.f - static_cast<float>(m8[j])) * kMask;  // the model's form
-    for (int64_t j = K; j < Kp; ++j) x[j] = -3.0e38f;
-    if (!given) {
-      float mx = -3.0e38f;
-#pragma omp simd reduction(max : mx)
-      for (int64_t j = 0; j < Kp; ++j) mx = std::max(mx, x[j]);
-      m[r] = mx;
+    const float* b = bias + r * Kp;
+    __m512 vmax = _mm512_set1_ps(-3.0e38f);
+    for (int64_t j = 0; j < Kp; j += 16) {  // explicit: GCC left `reduction(max)` scalar
+      const __m512 xj = _mm512_add_ps(_mm512_loadu_ps(x + j), _mm512_loadu_ps(b + j));
+      _mm512_storeu_ps(x + j, xj);
+      vmax = _mm512_max_ps(vmax, xj);
     }
+    if (!given) m[r] = _mm512_reduce_max_ps(vmax);
     const float mx = m[r];
     float sum = 0.f;
 #pragma omp simd reduction(+ : sum)
@@ -143,24 +142,8 @@ inline void softmax_rows(float* __restrict s, const bool* __restrict mrows, int6
   }
 }
 
-// keep[r * Kp + j] = 1 / (1 - rate) or 0 from the hash of the probability's flat index.
-template <int R>
-inline void keep_rows(uint64_t first_row, int64_t K, int64_t Kp, uint32_t s0, uint32_t s1, uint32_t thr, float scale,
-                      float* __restrict keep) {
-  for (int r = 0; r < R; ++r) {
-    const uint64_t base = (first_row + r) * static_cast<uint64_t>(K);
-    float* k = keep + r * Kp;
-#pragma omp simd
-    for (int64_t j = 0; j < K; ++j) {
-      const uint32_t bits = fmix32(fmix32(static_cast<uint32_t>(base + j) * 0x9E3779B9u + s0) ^ s1);
-      k[j] = bits >= thr ? scale : 0.f;
-    }
-    for (int64_t j = K; j < Kp; ++j) k[j] = 0.f;
-  }
-}
-
 struct Common {
-  int64_t N, Q, K, Kp, H;
+  int64_t N, Q, K, H;
   float qscale, inv_keep;
   uint32_t thr, s0, s1;
   bool drop;
@@ -168,7 +151,7 @@ struct Common {
 
 Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, bool train) {
   Common c;
-  c.N = D.N, c.Q = D.Q, c.K = D.K, c.Kp = (D.K + 15) / 16 * 16, c.H = D.H;
+  c.N = D.N, c.Q = D.Q, c.K = D.K, c.H = D.H;
   c.qscale = 1.f / std::sqrt(16.f);
   c.inv_keep = 1.f / (1.f - rate);
   c.thr = static_cast<uint32_t>(std::min(std::llround(rate * 4294967296.0), 4294967295LL));
@@ -177,79 +160,158 @@ Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, boo
   return c;
 }
 
-// (n, h)'s keys transposed and zero-padded: dst (16, Kp) from src (N, K, H, 16).
-void transpose_keys(const float* src, const Common& c, int64_t n, int64_t h, float* dst) {
-  std::fill(dst, dst + 16 * c.Kp, 0.f);
-  for (int64_t j = 0; j < c.K; ++j)
-    for (int d = 0; d < 16; ++d) dst[d * c.Kp + j] = src[((n * c.K + j) * c.H + h) * 16 + d];
+// One scene's mask, compacted: the keys some query may see (cols, ascending), the queries
+// that see some key (rows), and the additive mask on those (bias, (rows, Kp)). Other keys
+// get probability 0 in every row; other queries have no context (0) and no gradient.
+struct Scene {
+  std::vector<int32_t> rows, cols;
+  std::vector<float> bias;
+  std::vector<uint8_t> seen;
+  int64_t Kc = 0, Kp = 0;
+
+  void scan(const bool* mask, int64_t Q, int64_t K) {
+    const uint8_t* m = reinterpret_cast<const uint8_t*>(mask);
+    seen.assign(K, 0);
+    rows.clear();
+    cols.clear();
+    for (int64_t q = 0; q < Q; ++q) {
+      uint8_t any = 0;
+      const uint8_t* mq = m + q * K;
+      for (int64_t j = 0; j < K; ++j) {
+        seen[j] |= mq[j];
+        any |= mq[j];
+      }
+      if (any) rows.push_back(static_cast<int32_t>(q));
+    }
+    for (int64_t j = 0; j < K; ++j)
+      if (seen[j]) cols.push_back(static_cast<int32_t>(j));
+    Kc = static_cast<int64_t>(cols.size());
+    Kp = (Kc + 15) / 16 * 16;
+    bias.resize(rows.size() * Kp);
+    for (size_t r = 0; r < rows.size(); ++r) {
+      const uint8_t* mq = m + rows[r] * K;
+      float* b = bias.data() + r * Kp;
+      for (int64_t j = 0; j < Kc; ++j) b[j] = (1.f - static_cast<float>(mq[cols[j]])) * kMask;  // the model's form
+      for (int64_t j = Kc; j < Kp; ++j) b[j] = -3.0e38f;
+    }
+  }
+};
+
+// keep[r * Kp + j] = 1 / (1 - rate) or 0 from the hash of the probability's flat index in
+// the uncompacted (N, H, Q, K) tensor, as model/dropout.py draws it.
+template <int R>
+inline void keep_rows(const Common& c, const Scene& S, const uint64_t* flat_rows, float* __restrict keep) {
+  const int32_t* __restrict cols = S.cols.data();
+  for (int r = 0; r < R; ++r) {
+    const uint64_t base = flat_rows[r] * static_cast<uint64_t>(c.K);
+    float* k = keep + r * S.Kp;
+#pragma omp simd
+    for (int64_t j = 0; j < S.Kc; ++j) {
+      const uint32_t bits = fmix32(fmix32(static_cast<uint32_t>(base + cols[j]) * 0x9E3779B9u + c.s0) ^ c.s1);
+      k[j] = bits >= c.thr ? c.inv_keep : 0.f;
+    }
+    for (int64_t j = S.Kc; j < S.Kp; ++j) k[j] = 0.f;
+  }
 }
 
-void gather_rows(const float* src, const Common& c, int64_t n, int64_t h, float* dst) {  // (K, 16)
-  for (int64_t j = 0; j < c.K; ++j) std::memcpy(dst + 16 * j, src + ((n * c.K + j) * c.H + h) * 16, 64);
+// (n, h)'s scene keys transposed and zero-padded: dst (16, Kp) from src (N, K, H, 16).
+void transpose_keys(const float* src, const Common& c, const Scene& S, int64_t n, int64_t h, float* dst) {
+  std::fill(dst, dst + 16 * S.Kp, 0.f);
+  for (int64_t j = 0; j < S.Kc; ++j) {
+    const float* x = src + ((n * c.K + S.cols[j]) * c.H + h) * 16;
+    for (int d = 0; d < 16; ++d) dst[d * S.Kp + j] = x[d];
+  }
+}
+
+void gather_rows(const float* src, const Common& c, const Scene& S, int64_t n, int64_t h, float* dst) {  // (Kc, 16)
+  for (int64_t j = 0; j < S.Kc; ++j) std::memcpy(dst + 16 * j, src + ((n * c.K + S.cols[j]) * c.H + h) * 16, 64);
+}
+
+// Scene rows t .. t + R - 1: their query indices' offsets into (N, Q, H, 16) and their flat
+// row indices into (N, H, Q).
+template <int R>
+inline void row_index(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, int64_t* at,
+                      uint64_t* flat) {
+  for (int r = 0; r < R; ++r) {
+    const int64_t q = S.rows[t + r];
+    at[r] = ((n * c.Q + q) * c.H + h) * 16;
+    flat[r] = static_cast<uint64_t>((n * c.H + h) * c.Q + q);
+  }
 }
 
 template <int R>
-void forward_rows(const Common& c, int64_t n, int64_t h, int64_t i, const float* qp, const bool* mp,
+void forward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, const float* qp,
                   const float* kT, const float* vc, float* s, float* keep, float* out, float* mx, float* sm) {
+  int64_t at[R];
+  uint64_t flat[R];
+  row_index<R>(c, S, n, h, t, at, flat);
   alignas(64) float qs[R * 16];
   for (int r = 0; r < R; ++r)
-    for (int d = 0; d < 16; ++d) qs[r * 16 + d] = qp[((n * c.Q + i + r) * c.H + h) * 16 + d] * c.qscale;
-  dots<R>(qs, kT, c.Kp, s);
-  const int64_t row = (n * c.H + h) * c.Q + i;
-  softmax_rows<R>(s, mp + (n * c.Q + i) * c.K, c.K, c.Kp, mx + row, sm + row, false);
+    for (int d = 0; d < 16; ++d) qs[r * 16 + d] = qp[at[r] + d] * c.qscale;
+  dots<R>(qs, kT, S.Kp, s);
+  float m[R], l[R];
+  softmax_rows<R>(s, S.bias.data() + t * S.Kp, S.Kp, m, l, false);
   if (c.drop) {
-    keep_rows<R>(row, c.K, c.Kp, c.s0, c.s1, c.thr, c.inv_keep, keep);
+    keep_rows<R>(c, S, flat, keep);
 #pragma omp simd
-    for (int64_t j = 0; j < R * c.Kp; ++j) s[j] *= keep[j];
+    for (int64_t j = 0; j < R * S.Kp; ++j) s[j] *= keep[j];
   }
   __m512 o[R];
-  weighted_rows<R>(s, c.Kp, vc, c.K, o);
-  for (int r = 0; r < R; ++r) _mm512_storeu_ps(out + ((n * c.Q + i + r) * c.H + h) * 16, o[r]);
+  weighted_rows<R>(s, S.Kp, vc, S.Kc, o);
+  for (int r = 0; r < R; ++r) {
+    _mm512_storeu_ps(out + at[r], o[r]);
+    mx[flat[r]] = m[r];
+    sm[flat[r]] = l[r];
+  }
 }
 
 template <int R>
-void backward_rows(const Common& c, int64_t n, int64_t h, int64_t i, const float* qp, const float* gp,
-                   const bool* mp, const float* mx, const float* sm, const float* kT, const float* vT,
+void backward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, const float* qp,
+                   const float* gp, const float* mxp, const float* smp, const float* kT, const float* vT,
                    const float* kc, float* p, float* keep, float* dp, float* dkh, float* dvh, float* dq) {
+  int64_t at[R];
+  uint64_t flat[R];
+  row_index<R>(c, S, n, h, t, at, flat);
+  const int64_t Kp = S.Kp;
   alignas(64) float qs[R * 16], gs[R * 16];
   __m512 qv[R], gv[R];
+  float m[R], l[R];
   for (int r = 0; r < R; ++r) {
-    const int64_t at = ((n * c.Q + i + r) * c.H + h) * 16;
-    for (int d = 0; d < 16; ++d) qs[r * 16 + d] = qp[at + d] * c.qscale;
-    std::memcpy(gs + r * 16, gp + at, 64);
-    qv[r] = _mm512_loadu_ps(qp + at);
-    gv[r] = _mm512_loadu_ps(gp + at);
+    for (int d = 0; d < 16; ++d) qs[r * 16 + d] = qp[at[r] + d] * c.qscale;
+    std::memcpy(gs + r * 16, gp + at[r], 64);
+    qv[r] = _mm512_loadu_ps(qp + at[r]);
+    gv[r] = _mm512_loadu_ps(gp + at[r]);
+    m[r] = mxp[flat[r]];
+    l[r] = smp[flat[r]];
   }
-  const int64_t row = (n * c.H + h) * c.Q + i;
-  dots<R>(qs, kT, c.Kp, p);
-  softmax_rows<R>(p, mp + (n * c.Q + i) * c.K, c.K, c.Kp, const_cast<float*>(mx + row),
-                  const_cast<float*>(sm + row), true);
-  if (c.drop) keep_rows<R>(row, c.K, c.Kp, c.s0, c.s1, c.thr, c.inv_keep, keep);
+  dots<R>(qs, kT, Kp, p);
+  softmax_rows<R>(p, S.bias.data() + t * Kp, Kp, m, l, true);
+  if (c.drop) keep_rows<R>(c, S, flat, keep);
   if (c.drop) {  // dv_j += (p keep)_rj g_r, with dp as scratch for p keep
 #pragma omp simd
-    for (int64_t j = 0; j < R * c.Kp; ++j) dp[j] = p[j] * keep[j];
-    add_outer<R>(dp, c.Kp, gv, c.K, dvh);
+    for (int64_t j = 0; j < R * Kp; ++j) dp[j] = p[j] * keep[j];
+    add_outer<R>(dp, Kp, gv, S.Kc, dvh);
   } else {
-    add_outer<R>(p, c.Kp, gv, c.K, dvh);
+    add_outer<R>(p, Kp, gv, S.Kc, dvh);
   }
-  dots<R>(gs, vT, c.Kp, dp);  // g_r . v_j
+  dots<R>(gs, vT, Kp, dp);  // g_r . v_j
   if (c.drop) {
 #pragma omp simd
-    for (int64_t j = 0; j < R * c.Kp; ++j) dp[j] *= keep[j];
+    for (int64_t j = 0; j < R * Kp; ++j) dp[j] *= keep[j];
   }
   for (int r = 0; r < R; ++r) {
-    float* pr = p + r * c.Kp;
-    float* dr = dp + r * c.Kp;
+    float* pr = p + r * Kp;
+    float* dr = dp + r * Kp;
     float dsum = 0.f;
 #pragma omp simd reduction(+ : dsum)
-    for (int64_t j = 0; j < c.Kp; ++j) dsum += pr[j] * dr[j];
+    for (int64_t j = 0; j < Kp; ++j) dsum += pr[j] * dr[j];
 #pragma omp simd
-    for (int64_t j = 0; j < c.Kp; ++j) dr[j] = pr[j] * (dr[j] - dsum) * c.qscale;
+    for (int64_t j = 0; j < Kp; ++j) dr[j] = pr[j] * (dr[j] - dsum) * c.qscale;
   }
   __m512 o[R];
-  weighted_rows<R>(dp, c.Kp, kc, c.K, o);
-  for (int r = 0; r < R; ++r) _mm512_storeu_ps(dq + ((n * c.Q + i + r) * c.H + h) * 16, o[r]);
-  add_outer<R>(dp, c.Kp, qv, c.K, dkh);
+  weighted_rows<R>(dp, Kp, kc, S.Kc, o);
+  for (int r = 0; r < R; ++r) _mm512_storeu_ps(dq + at[r], o[r]);
+  add_outer<R>(dp, Kp, qv, S.Kc, dkh);
 }
 
 }  // namespace
@@ -263,19 +325,26 @@ static ffi::Error AttnForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, 
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
   const Common c = common(D, seeds, rate, train);
-  std::vector<float> kT(16 * c.Kp), vc(16 * c.K), s(kRows * c.Kp), keep(kRows * c.Kp);
-  for (int64_t n = 0; n < c.N; ++n)
+  float *out = ctx->typed_data(), *mx = row_max->typed_data(), *sm = row_sum->typed_data();
+  std::fill(out, out + c.N * c.Q * c.H * 16, 0.f);  // queries without a key keep these
+  std::fill(mx, mx + c.N * c.H * c.Q, 0.f);
+  std::fill(sm, sm + c.N * c.H * c.Q, 1.f);
+  Scene S;
+  std::vector<float> kT, vc, s, keep;
+  for (int64_t n = 0; n < c.N; ++n) {
+    S.scan(mask.typed_data() + n * c.Q * c.K, c.Q, c.K);
+    if (S.rows.empty()) continue;
+    kT.resize(16 * S.Kp), vc.resize(16 * S.Kc), s.resize(kRows * S.Kp), keep.resize(kRows * S.Kp);
     for (int64_t h = 0; h < c.H; ++h) {
-      transpose_keys(k.typed_data(), c, n, h, kT.data());
-      gather_rows(v.typed_data(), c, n, h, vc.data());
-      int64_t i = 0;
-      for (; i + kRows <= c.Q; i += kRows)
-        forward_rows<kRows>(c, n, h, i, q.typed_data(), mask.typed_data(), kT.data(), vc.data(), s.data(),
-                            keep.data(), ctx->typed_data(), row_max->typed_data(), row_sum->typed_data());
-      for (; i < c.Q; ++i)
-        forward_rows<1>(c, n, h, i, q.typed_data(), mask.typed_data(), kT.data(), vc.data(), s.data(), keep.data(),
-                        ctx->typed_data(), row_max->typed_data(), row_sum->typed_data());
+      transpose_keys(k.typed_data(), c, S, n, h, kT.data());
+      gather_rows(v.typed_data(), c, S, n, h, vc.data());
+      size_t t = 0;
+      for (; t + kRows <= S.rows.size(); t += kRows)
+        forward_rows<kRows>(c, S, n, h, t, q.typed_data(), kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
+      for (; t < S.rows.size(); ++t)
+        forward_rows<1>(c, S, n, h, t, q.typed_data(), kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
     }
+  }
   return ffi::Error::Success();
 }
 
@@ -287,30 +356,38 @@ static ffi::Error AttnBackward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k,
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
   const Common c = common(D, seeds, rate, train);
-  std::vector<float> kT(16 * c.Kp), vT(16 * c.Kp), kc(16 * c.K), p(kRows * c.Kp), keep(kRows * c.Kp),
-      dp(kRows * c.Kp), dkh(16 * c.K), dvh(16 * c.K);
-  float *dkp = dk->typed_data(), *dvp = dv->typed_data();
-  for (int64_t n = 0; n < c.N; ++n)
+  float *dqp = dq->typed_data(), *dkp = dk->typed_data(), *dvp = dv->typed_data();
+  std::fill(dqp, dqp + c.N * c.Q * c.H * 16, 0.f);
+  std::fill(dkp, dkp + c.N * c.K * c.H * 16, 0.f);
+  std::fill(dvp, dvp + c.N * c.K * c.H * 16, 0.f);
+  Scene S;
+  std::vector<float> kT, vT, kc, p, keep, dp, dkh, dvh;
+  for (int64_t n = 0; n < c.N; ++n) {
+    S.scan(mask.typed_data() + n * c.Q * c.K, c.Q, c.K);
+    if (S.rows.empty()) continue;
+    kT.resize(16 * S.Kp), vT.resize(16 * S.Kp), kc.resize(16 * S.Kc), p.resize(kRows * S.Kp),
+        keep.resize(kRows * S.Kp), dp.resize(kRows * S.Kp), dkh.resize(16 * S.Kc), dvh.resize(16 * S.Kc);
     for (int64_t h = 0; h < c.H; ++h) {
-      transpose_keys(k.typed_data(), c, n, h, kT.data());
-      transpose_keys(v.typed_data(), c, n, h, vT.data());
-      gather_rows(k.typed_data(), c, n, h, kc.data());
+      transpose_keys(k.typed_data(), c, S, n, h, kT.data());
+      transpose_keys(v.typed_data(), c, S, n, h, vT.data());
+      gather_rows(k.typed_data(), c, S, n, h, kc.data());
       std::fill(dkh.begin(), dkh.end(), 0.f);
       std::fill(dvh.begin(), dvh.end(), 0.f);
-      int64_t i = 0;
-      for (; i + kRows <= c.Q; i += kRows)
-        backward_rows<kRows>(c, n, h, i, q.typed_data(), dctx.typed_data(), mask.typed_data(), row_max.typed_data(),
+      size_t t = 0;
+      for (; t + kRows <= S.rows.size(); t += kRows)
+        backward_rows<kRows>(c, S, n, h, t, q.typed_data(), dctx.typed_data(), row_max.typed_data(),
                              row_sum.typed_data(), kT.data(), vT.data(), kc.data(), p.data(), keep.data(), dp.data(),
-                             dkh.data(), dvh.data(), dq->typed_data());
-      for (; i < c.Q; ++i)
-        backward_rows<1>(c, n, h, i, q.typed_data(), dctx.typed_data(), mask.typed_data(), row_max.typed_data(),
+                             dkh.data(), dvh.data(), dqp);
+      for (; t < S.rows.size(); ++t)
+        backward_rows<1>(c, S, n, h, t, q.typed_data(), dctx.typed_data(), row_max.typed_data(),
                          row_sum.typed_data(), kT.data(), vT.data(), kc.data(), p.data(), keep.data(), dp.data(),
-                         dkh.data(), dvh.data(), dq->typed_data());
-      for (int64_t j = 0; j < c.K; ++j) {
-        std::memcpy(dkp + ((n * c.K + j) * c.H + h) * 16, dkh.data() + 16 * j, 64);
-        std::memcpy(dvp + ((n * c.K + j) * c.H + h) * 16, dvh.data() + 16 * j, 64);
+                         dkh.data(), dvh.data(), dqp);
+      for (int64_t j = 0; j < S.Kc; ++j) {
+        std::memcpy(dkp + ((n * c.K + S.cols[j]) * c.H + h) * 16, dkh.data() + 16 * j, 64);
+        std::memcpy(dvp + ((n * c.K + S.cols[j]) * c.H + h) * 16, dvh.data() + 16 * j, 64);
       }
     }
+  }
   return ffi::Error::Success();
 }
 

@@ -36,8 +36,8 @@ class ModelConfig:
     interaction_order: str = "iterative"  # | "sequential"
     subgraphs: str = "dual"  # | "shared": one polyline encoder for agents and lanes
     init: str = "torch"  # U(±1/sqrt(fan_in)) weights and biases as the official model | "flax" (lecun_normal, 0)
-    # subgraph and interaction LayerNorms and attention cores in C++ (adapt_jax.kernels): the
-    # same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++
+    # LayerNorms, attention cores and dense layers' weight gradients in C++ (adapt_jax.kernels):
+    # the same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++
     cpu_kernels: bool = False
 
     def validate(self) -> "ModelConfig":
@@ -141,7 +141,7 @@ class ADAPT(nn.Module):
         self.interaction_module = InteractionModule(c.hidden, c.num_heads, c.depth, c.dropout,
                                                     c.interaction_order, cpp)
         self.trajectory_decoder = TrajectoryDecoder(c.head, c.num_modes, c.num_future,
-                                                    c.stop_gradient, c.refinement)
+                                                    c.stop_gradient, c.refinement, cpp)
 
     def __call__(self, batch: Batch, deterministic: bool = True,
                  pack: Optional[PackBudget] = None) -> ModelOutput:

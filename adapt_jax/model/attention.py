@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_jax.model.dropout import Dropout
-from adapt_jax.model.mlp import MLP, layer_norm
+from adapt_jax.model.mlp import MLP, Linear, layer_norm
 
 MASK_VALUE = -10000.0
 
@@ -25,7 +25,7 @@ class MultiHeadAttention(nn.Module):
     hidden: int = 128
     num_heads: int = 8
     dropout: float = 0.1
-    kernel: bool = False  # the core (scores ... values) in C++, `adapt_jax.kernels.attention_core`
+    kernel: bool = False  # the core (scores ... values) and weight gradients in C++ (adapt_jax.kernels)
 
     @nn.compact
     def __call__(self, q_in: jax.Array, kv_in: jax.Array, mask: jax.Array,
@@ -38,16 +38,19 @@ class MultiHeadAttention(nn.Module):
         def heads(x):  # (..., N, D) -> (..., N, H, dh)
             return x.reshape(*x.shape[:-1], H, dh)
 
-        q = heads(nn.Dense(self.hidden, name="query")(q_in))
-        k = heads(nn.Dense(self.hidden, use_bias=False, name="key")(kv_in))
-        v = heads(nn.Dense(self.hidden, name="value")(kv_in))
+        def dense(name, use_bias=True):
+            return Linear(self.hidden, use_bias, kernel_grad=self.kernel, name=name)
+
+        q = heads(dense("query")(q_in))
+        k = heads(dense("key", use_bias=False)(kv_in))
+        v = heads(dense("value")(kv_in))
         has_key = jnp.any(mask, axis=-1)  # (..., Q)
         if self.kernel:
             ctx = self._kernel_core(q, k, v, mask, deterministic)
         else:
             ctx = self._core(q, k, v, mask, has_key, deterministic)
         ctx = ctx.reshape(*ctx.shape[:-2], self.hidden) * has_key[..., None]
-        return nn.Dense(self.hidden, name="last_projection")(ctx)
+        return dense("last_projection")(ctx)
 
     def _core(self, q, k, v, mask, has_key, deterministic):
         """(..., Q, H, dh), (..., K, H, dh) x 2, (..., Q, K), (..., Q) -> (..., Q, H, dh)."""

@@ -23,6 +23,7 @@ class TrajectoryDecoder(nn.Module):
     num_future: int = 30
     stop_gradient: bool = True
     refinement: bool = True
+    kernels: bool = False  # LayerNorms and weight gradients in C++ (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, agent_features: jax.Array, meta: jax.Array):
@@ -32,20 +33,20 @@ class TrajectoryDecoder(nn.Module):
         sg = jax.lax.stop_gradient if self.stop_gradient else (lambda x: x)
         f = jnp.concatenate([agent_features, meta], axis=-1)  # (..., A, 133)
         if self.head == "static":
-            raw = StaticHead(2 * K, name="endpoint_predictor")(f)
+            raw = StaticHead(2 * K, kernels=self.kernels, name="endpoint_predictor")(f)
         elif self.head == "adaptive":
-            raw = AdaptiveHead(2 * K, name="endpoint_predictor")(f)
+            raw = AdaptiveHead(2 * K, self.kernels, name="endpoint_predictor")(f)
         else:
             raise ValueError(f"head must be 'static' or 'adaptive', got {self.head!r}")
         endpoints = raw.reshape(*raw.shape[:-1], K, 2)  # (..., A, K, 2)
         fk = f[..., None, :]  # (..., A, 1, 133): shared by the K modes (a broadcast part)
         refined = endpoints
         if self.refinement:
-            refiner = MLP(2, residual=True, name="endpoint_refiner")
+            refiner = MLP(2, residual=True, kernels=self.kernels, name="endpoint_refiner")
             refined = endpoints + refiner((fk, sg(endpoints)))
         g = (fk, sg(refined))  # = concat([f, e'_k]) per mode, (..., A, K, 135)
-        body = MLP(2 * (T - 1), residual=True, name="get_trajectory")(g)
+        body = MLP(2 * (T - 1), residual=True, kernels=self.kernels, name="get_trajectory")(g)
         body = body.reshape(*body.shape[:-1], T - 1, 2)
-        logits = MLP(1, residual=True, name="get_prob")(g)[..., 0]
+        logits = MLP(1, residual=True, kernels=self.kernels, name="get_prob")(g)[..., 0]
         trajectories = jnp.concatenate([body, refined[..., None, :]], axis=-2)
         return trajectories, logits, endpoints

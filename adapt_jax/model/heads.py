@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from adapt_jax.model.mlp import MLP, layer_norm
+from adapt_jax.model.mlp import MLP, Linear, layer_norm
 
 
 class StaticHead(MLP):
@@ -27,17 +27,22 @@ class StaticHead(MLP):
 
 class AdaptiveHead(nn.Module):
     out_dim: int = 12
+    kernels: bool = False  # LayerNorms and weight gradients in C++ (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, f: jax.Array) -> jax.Array:
         d_in, d_out = f.shape[-1], self.out_dim
-        w = MLP(d_in, residual=True, name="mlp")(f)
-        W1 = nn.Dense(d_in * d_out, name="weight_layer1")(w).reshape(*w.shape[:-1], d_out, d_in)
-        b1 = nn.Dense(d_out, name="bias1")(w)
-        W2 = nn.Dense(d_out * d_out, name="weight_layer2")(w).reshape(*w.shape[:-1], d_out, d_out)
-        b2 = nn.Dense(d_out, name="bias2")(w)
+
+        def dense(n, name):
+            return Linear(n, kernel_grad=self.kernels, name=name)
+
+        w = MLP(d_in, residual=True, kernels=self.kernels, name="mlp")(f)
+        W1 = dense(d_in * d_out, "weight_layer1")(w).reshape(*w.shape[:-1], d_out, d_in)
+        b1 = dense(d_out, "bias1")(w)
+        W2 = dense(d_out * d_out, "weight_layer2")(w).reshape(*w.shape[:-1], d_out, d_out)
+        b2 = dense(d_out, "bias2")(w)
         self.sow("intermediates", "W1", W1)
         self.sow("intermediates", "W2", W2)
         h = jnp.einsum("...oi,...i->...o", W1, f) + b1
-        h = nn.relu(layer_norm("norm1")(h))
+        h = nn.relu(layer_norm("norm1", self.kernels)(h))
         return jnp.einsum("...oi,...i->...o", W2, h) + b2

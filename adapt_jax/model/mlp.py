@@ -35,8 +35,8 @@ class Gathered:
     def width(self) -> int:
         return self.table.shape[-1]
 
-    def times(self, kernel: jax.Array) -> jax.Array:
-        return jnp.take_along_axis(self.table @ kernel, self.index[..., None], axis=-2)
+    def times(self, kernel: jax.Array, matmul=jnp.matmul) -> jax.Array:
+        return jnp.take_along_axis(matmul(self.table, kernel), self.index[..., None], axis=-2)
 
 
 Part = Union[jax.Array, Gathered]
@@ -104,20 +104,28 @@ def _width(p: Part) -> int:
 
 
 class Linear(nn.Module):
-    """nn.Dense (same parameters and init) applied to concat(parts) without building it."""
+    """nn.Dense (same parameters and init) applied to concat(parts) without building it.
+    `kernel_grad`: the weight gradient in C++ (`adapt_jax.kernels.matmul`, model.cpu_kernels)."""
 
     features: int
+    use_bias: bool = True
+    kernel_grad: bool = False
 
     @nn.compact
     def __call__(self, x: Parts) -> jax.Array:
         parts = _parts(x)
         d_in = sum(_width(p) for p in parts)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (d_in, self.features))
-        out = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        out = self.param("bias", nn.initializers.zeros_init(), (self.features,)) if self.use_bias else None
+        if self.kernel_grad:
+            from adapt_jax.kernels import matmul
+        else:
+            matmul = jnp.matmul
         start = 0
         for p in parts:
             k = kernel[start:start + _width(p)]
-            out = out + (p.times(k) if isinstance(p, Gathered) else p @ k)
+            y = p.times(k, matmul) if isinstance(p, Gathered) else matmul(p, k)
+            out = y if out is None else out + y
             start += _width(p)
         return out
 
@@ -126,11 +134,12 @@ class MLP(nn.Module):
     out_dim: int
     hidden_dim: Optional[int] = None
     residual: bool = False
-    kernels: bool = False  # its LayerNorm in C++ (model.cpu_kernels)
+    kernels: bool = False  # its LayerNorm and weight gradients in C++ (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, x: Parts) -> jax.Array:  # (..., in) -> (..., out)
         parts = _parts(x)
         hidden = self.hidden_dim or sum(_width(p) for p in parts)
-        h = nn.relu(layer_norm("norm", self.kernels)(Linear(hidden, name="layer1")(parts)))
-        return Linear(self.out_dim, name="layer2")((h, *parts) if self.residual else h)
+        h = Linear(hidden, kernel_grad=self.kernels, name="layer1")(parts)
+        h = nn.relu(layer_norm("norm", self.kernels)(h))
+        return Linear(self.out_dim, kernel_grad=self.kernels, name="layer2")((h, *parts) if self.residual else h)
