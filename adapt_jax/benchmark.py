@@ -33,6 +33,7 @@ import argparse
 import copy
 import ctypes
 import dataclasses
+import functools
 import importlib
 import itertools
 import json
@@ -403,8 +404,8 @@ class JaxSystem:
         from adapt_jax.model import PackBudget
 
         devices, micro = self.layout(batches[0].shape["B"])
-        packs = [PackBudget.of(b, devices, micro) for b in batches]
-        return PackBudget(*(max(p[i] for p in packs) for i in range(2)))
+        packs = [PackBudget.of(b, devices, micro, rows=self.model.config.cpu_kernels) for b in batches]
+        return functools.reduce(PackBudget.merge, packs)
 
     def make_step(self, batch_size: int, dropout: bool = True):
         """The project's jitted train step `(state, batch, pack) -> (state, metrics)` for this

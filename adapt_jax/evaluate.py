@@ -131,10 +131,10 @@ def make_eval_step(model: ADAPT, multi_agent: bool, mesh: Optional[Mesh] = None,
         return dict(loss=loss, n=n, trajectories=out.trajectories, probs=probs, **terms)
 
     if mesh is None:
-        return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
+        return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors, rows=model.config.cpu_kernels)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data), out_shardings=repl),
-                      mesh.devices.size, pack_vectors)
+                      mesh.devices.size, pack_vectors, rows=model.config.cpu_kernels)
 
 
 def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: bool = True) -> PackedStep:
@@ -147,7 +147,7 @@ def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: b
         return out.trajectories, jax.nn.softmax(out.logits / PROB_TEMPERATURE, axis=-1)
 
     if mesh is None:
-        return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors)
+        return PackedStep(jax.jit(step, static_argnums=2), 1, pack_vectors, rows=model.config.cpu_kernels)
     if model.config.cpu_kernels and mesh.devices.size > 1:  # each device its own rows (adapt_jax.kernels)
         whole = step
 
@@ -156,7 +156,7 @@ def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: b
                                  in_specs=(P(), P("data")), out_specs=P("data"), check_vma=False)(variables, batch)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     return PackedStep(jax.jit(step, static_argnums=2, in_shardings=(repl, data), out_shardings=repl),
-                      mesh.devices.size, pack_vectors)
+                      mesh.devices.size, pack_vectors, rows=model.config.cpu_kernels)
 
 
 @dataclasses.dataclass

@@ -351,11 +351,11 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
 
     if mesh is None:
         return PackedStep(jax.jit(train_step, donate_argnums=0, static_argnums=2), 1, pack_vectors,
-                          microbatches)
+                          microbatches, rows=model.config.cpu_kernels)
     repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     fn = jax.jit(train_step, donate_argnums=0, static_argnums=2, in_shardings=(repl, data),
                  out_shardings=(repl, repl))
-    return PackedStep(fn, mesh.devices.size, pack_vectors, microbatches)
+    return PackedStep(fn, mesh.devices.size, pack_vectors, microbatches, rows=model.config.cpu_kernels)
 
 
 class Steps(NamedTuple):

@@ -166,3 +166,24 @@ def test_packed_step_budget_only_grows_and_its_floor_round_trips():
     assert other(small) == PackBudget.of(big)
     other.set_floor(None)
     assert other(small) == PackBudget.of(small)
+
+
+def test_row_budgets_merge_round_trip_and_read_old_floors():
+    big = random_batch(np.random.default_rng(4), [(6, 9), (5, 8)], Va=9, Vl=9)
+    small = random_batch(np.random.default_rng(5), [(1, 1), (1, 1)], pad=(5, 0, 8, 0), Va=9, Vl=9)
+    rows = PackBudget.of(big, rows=True)
+    assert rows[:2] == PackBudget.of(big)[:2] and rows.agent_rows[0] == 1
+    assert rows.agent_rows[1] >= 11 and rows.lane_rows[1] >= 17  # the batch's real agents and lanes
+    assert PackBudget.of(big, 2, rows=True).per_device().lane_rows == (1, PackBudget.of(big, 2, rows=True).lane_rows[1])
+    step = PackedStep(lambda b, pack: pack, rows=True)
+    assert step(big) == rows and step(small) == rows  # the high-water mark holds the row budgets too
+    other = PackedStep(lambda b, pack: pack, rows=True)
+    other.set_floor(step.floor())
+    assert other(small) == rows
+    plain = PackedStep(lambda b, pack: pack)
+    plain.set_floor(step.floor())  # a floor with row budgets, read by a step without them
+    assert plain(small) == PackBudget.of(big)
+    old = [[k, packs[:2]] for k, packs in step.floor()]  # a checkpoint's floor from before row budgets
+    other.set_floor(old)
+    assert other(small) == PackBudget.of(big)._replace(agent_rows=PackBudget.of(small, rows=True).agent_rows,
+                                                       lane_rows=PackBudget.of(small, rows=True).lane_rows)

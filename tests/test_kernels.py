@@ -14,7 +14,7 @@ import pytest
 
 from adapt_jax import kernels
 from adapt_jax.loss import adapt_loss
-from adapt_jax.model import ADAPT, ModelConfig
+from adapt_jax.model import ADAPT, ModelConfig, PackBudget
 from adapt_jax.model.attention import MultiHeadAttention
 from adapt_jax.model.mlp import layer_norm_fn
 from scenes import random_batch
@@ -93,27 +93,81 @@ def test_attention_kernel_matches_flax_attention_with_the_same_dropout(determini
         assert float(jnp.abs(out_eval - out).max()) > 1e-3
 
 
-def test_model_with_cpu_kernels_computes_the_same_function():
-    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20)], pad=(2, 1, 3, 1))
+@pytest.mark.parametrize("packed", [None, 1, 2], ids=["padded", "rows-1-group", "rows-2-groups"])
+def test_model_with_cpu_kernels_computes_the_same_function(packed):
+    # packed: the interaction on the real rows (PackBudget row budgets of 1 or 2 groups), a
+    # scene without lanes among them
+    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20), (4, 0), (1, 7)], pad=(2, 1, 3, 1))
     plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
     variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)
     rngs = {"dropout": jax.random.PRNGKey(3)}
+    pack = packed and PackBudget.of(batch, packed, rows=True)
+    pack0 = packed and PackBudget.of(batch, packed)
 
-    def value_and_grad(model):
+    def value_and_grad(model, pack):
         def loss(params):
-            out = model.apply({"params": params}, batch, deterministic=False, rngs=rngs)
+            out = model.apply({"params": params}, batch, deterministic=False, rngs=rngs, pack=pack)
             return adapt_loss(out, batch, True)[0]
 
         return jax.jit(jax.value_and_grad(loss))(variables["params"])
 
-    (l1, g1), (l0, g0) = value_and_grad(cpp), value_and_grad(plain)
+    (l1, g1), (l0, g0) = value_and_grad(cpp, pack), value_and_grad(plain, pack0)
     assert abs(float(l1) - float(l0)) <= 1e-5 * abs(float(l0))
     scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
     assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
-    t1 = jax.jit(cpp.apply)(variables, batch).trajectories
-    t0 = jax.jit(plain.apply)(variables, batch).trajectories
+    t1 = jax.jit(lambda v: cpp.apply(v, batch, pack=pack).trajectories)(variables)
+    t0 = jax.jit(lambda v: plain.apply(v, batch, pack=pack0).trajectories)(variables)
     mask = np.asarray(batch.agent_mask)
     assert np.abs(np.asarray(t1) - np.asarray(t0))[mask].max() <= 1e-4
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_packed_attention_kernel_matches_the_padded_one(deterministic):
+    # 2 groups of 3 scenes (one without keys, one without queries), unused budget rows at the
+    # end: the packed call gives the real rows the padded call's values, dropout and gradients
+    rng = np.random.default_rng(4)
+    G, S, Q, K, H = 2, 3, 9, 6, 2
+    q_real = rng.random((G, S, Q)) < 0.6
+    k_real = rng.random((G, S, K)) < 0.7
+    k_real[0, 1] = False
+    q_real[1, 2] = False
+    q, k, v = (jnp.asarray(rng.standard_normal((G * S, n, H, 16)), jnp.float32) for n in (Q, K, K))
+    g = jnp.asarray(rng.standard_normal((G * S, Q, H, 16)), jnp.float32)
+    mask = jnp.asarray(q_real.reshape(G * S, Q)[:, :, None] & k_real.reshape(G * S, K)[:, None, :])
+    seeds = jnp.asarray([7, 11], jnp.uint32)
+    train = not deterministic
+
+    def pack(real, n):  # -> gather index (G, n), scene ids and slots, like model/interaction.py
+        flat = real.reshape(G, -1)
+        idx = np.stack([np.concatenate([np.nonzero(f)[0], np.full(n - f.sum(), flat.shape[1])]) for f in flat])
+        return idx, (idx // real.shape[-1]).astype(np.int32), (idx % real.shape[-1]).astype(np.int32)
+
+    nq, nk = int(q_real.reshape(G, -1).sum(1).max()) + 2, int(k_real.reshape(G, -1).sum(1).max()) + 1
+    (qi, q_scene, q_slot), (ki, k_scene, k_slot) = pack(q_real, nq), pack(k_real, nk)
+
+    def take(x, idx):  # (G·S, N, H, 16) -> (G, n, H, 16), unused rows from the last slot
+        x = x.reshape(G, -1, H, 16)
+        return jnp.take_along_axis(x, jnp.asarray(idx)[..., None, None], axis=1, mode="clip")
+
+    def padded(q, k, v):
+        return kernels.attention_core(q, k, v, mask, seeds, 0.3, train)
+
+    def packed(q, k, v):
+        return kernels.ragged_attention_core(take(q, qi), take(k, ki), take(v, ki), q_scene, k_scene, q_slot,
+                                             k_slot, seeds, S, Q, K, 0.3, train)
+
+    out0, vjp0 = jax.vjp(padded, q, k, v)
+    out1, vjp1 = jax.vjp(packed, q, k, v)
+    real = q_real.reshape(G, -1)
+    for grp in range(G):
+        rows = np.nonzero(real[grp])[0]
+        want = np.asarray(out0).reshape(G, -1, H, 16)[grp, rows]
+        np.testing.assert_array_equal(np.asarray(out1)[grp, :len(rows)], want)
+        assert float(jnp.abs(out1[grp, len(rows):]).max()) == 0.0  # unused rows: no keys
+    # the padded call's cotangent on the real rows only, the packed one's on the same rows
+    g_real = jnp.where(jnp.asarray(q_real.reshape(G * S, Q))[:, :, None, None], g, 0.0)
+    g_packed = take(g_real, qi) * (jnp.asarray(qi) < real.shape[1])[..., None, None]
+    _close(vjp1(g_packed), vjp0(g_real))
 
 
 def test_loading_the_kernels_keeps_subnormal_floats():

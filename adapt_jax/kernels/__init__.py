@@ -45,7 +45,8 @@ FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "
 # it, so that crtfastmath, whose load would flush subnormals to zero in the whole process,
 # is not linked in. LayerNorm keeps IEEE rounding.
 SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward")),
-           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward")),
+           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
+                                            "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",))}
 
 
@@ -204,3 +205,41 @@ def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
 
 
 matmul.defvjp(_matmul_forward, _matmul_backward)
+
+
+# --------------------------------------------------------------------------- packed attention
+
+
+def _ragged_forward(q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, scenes, qpad, kpad, rate, train):
+    G, nQ, H, _ = q.shape
+    stats = jax.ShapeDtypeStruct((G, H, nQ), q.dtype)
+    out = (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats)
+    ctx, row_max, row_sum = _ffi_call("AdaptRaggedAttnForward", out, q, k, v, q_scene, k_scene, q_slot, k_slot, seeds,
+                                      scenes=np.int64(scenes), qpad=np.int64(qpad), kpad=np.int64(kpad),
+                                      rate=np.float32(rate), train=bool(train))
+    return ctx, (q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum)
+
+
+def _ragged_backward(scenes, qpad, kpad, rate, train, res, g):
+    q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum = res
+    out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (q, k, v))
+    dq, dk, dv = _ffi_call("AdaptRaggedAttnBackward", out, q, k, v, q_scene, k_scene, q_slot, k_slot, seeds,
+                           row_max, row_sum, g, scenes=np.int64(scenes), qpad=np.int64(qpad), kpad=np.int64(kpad),
+                           rate=np.float32(rate), train=bool(train))
+    return dq, dk, dv, None, None, None, None, None
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8, 9, 10, 11, 12))
+def ragged_attention_core(q: jax.Array, k: jax.Array, v: jax.Array, q_scene: jax.Array, k_scene: jax.Array,
+                          q_slot: jax.Array, k_slot: jax.Array, seeds: jax.Array, scenes: int, qpad: int, kpad: int,
+                          rate: float, train: bool) -> jax.Array:
+    """`attention_core` on packed rows: every query attends to every key of its scene.
+    q (G, nQ, H, 16), k and v (G, nK, H, 16): the real rows of `scenes` scenes per group;
+    q_scene (G, nQ), k_scene (G, nK) int32 their scene in the group, ascending (ids ≥
+    `scenes` are unused rows); q_slot, k_slot int32 their slots in the padded scenes of
+    `qpad` and `kpad` rows, so that the dropout masks are those `attention_core` draws on the
+    padded (G·scenes, qpad, kpad) call. -> (G, nQ, H, 16), 0 for rows without keys."""
+    return _ragged_forward(q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, scenes, qpad, kpad, rate, train)[0]
+
+
+ragged_attention_core.defvjp(_ragged_forward, _ragged_backward)

@@ -143,7 +143,8 @@ inline void softmax_rows(float* __restrict s, const float* __restrict bias, int6
 }
 
 struct Common {
-  int64_t N, Q, K, H;
+  int64_t N, Q, K, H;  // q (N, Q, H, 16), k and v (N, K, H, 16)
+  int64_t qpad, kpad;  // the dropout hash's (scenes, H, qpad, kpad) probability tensor
   float qscale, inv_keep;
   uint32_t thr, s0, s1;
   bool drop;
@@ -152,6 +153,7 @@ struct Common {
 Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, bool train) {
   Common c;
   c.N = D.N, c.Q = D.Q, c.K = D.K, c.H = D.H;
+  c.qpad = D.Q, c.kpad = D.K;
   c.qscale = 1.f / std::sqrt(16.f);
   c.inv_keep = 1.f / (1.f - rate);
   c.thr = static_cast<uint32_t>(std::min(std::llround(rate * 4294967296.0), 4294967295LL));
@@ -160,17 +162,28 @@ Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, boo
   return c;
 }
 
-// One scene's mask, compacted: the keys some query may see (cols, ascending), the queries
-// that see some key (rows), and the additive mask on those (bias, (rows, Kp)). Other keys
-// get probability 0 in every row; other queries have no context (0) and no gradient.
+// One scene of a call: in group grp of the arrays, the queries that see some key (rows) and
+// the keys some query may see (cols), ascending, with the additive mask between them (bias,
+// (rows, Kp): the model's (1 - mask) * -10000, -3e38 on the padding to Kp). Other keys get
+// probability 0 in every row; other queries have no context (0) and no gradient. Dropout
+// draws from the scene's place in the padded (scenes, H, qpad, kpad) tensor: scene hscene,
+// rows hrows, columns hcols.
 struct Scene {
-  std::vector<int32_t> rows, cols;
+  int64_t grp = 0, hscene = 0, Kc = 0, Kp = 0;
+  std::vector<int32_t> rows, cols, hrows, hcols;
   std::vector<float> bias;
   std::vector<uint8_t> seen;
-  int64_t Kc = 0, Kp = 0;
 
-  void scan(const bool* mask, int64_t Q, int64_t K) {
-    const uint8_t* m = reinterpret_cast<const uint8_t*>(mask);
+  void pad_bias() {
+    Kc = static_cast<int64_t>(cols.size());
+    Kp = (Kc + 15) / 16 * 16;
+    bias.resize(rows.size() * Kp);
+  }
+
+  // From group n's (Q, K) mask.
+  void from_mask(const bool* mask, int64_t n, int64_t Q, int64_t K) {
+    const uint8_t* m = reinterpret_cast<const uint8_t*>(mask) + n * Q * K;
+    grp = hscene = n;
     seen.assign(K, 0);
     rows.clear();
     cols.clear();
@@ -185,9 +198,8 @@ struct Scene {
     }
     for (int64_t j = 0; j < K; ++j)
       if (seen[j]) cols.push_back(static_cast<int32_t>(j));
-    Kc = static_cast<int64_t>(cols.size());
-    Kp = (Kc + 15) / 16 * 16;
-    bias.resize(rows.size() * Kp);
+    hrows = rows, hcols = cols;
+    pad_bias();
     for (size_t r = 0; r < rows.size(); ++r) {
       const uint8_t* mq = m + rows[r] * K;
       float* b = bias.data() + r * Kp;
@@ -195,56 +207,76 @@ struct Scene {
       for (int64_t j = Kc; j < Kp; ++j) b[j] = -3.0e38f;
     }
   }
+
+  // Packed rows [q0, q1) and keys [k0, k1) of group g, all pairs real; their slots in the
+  // padded scene from q_slot, k_slot.
+  void from_ranges(int64_t g, int64_t scene, int64_t q0, int64_t q1, int64_t k0, int64_t k1, const int32_t* q_slot,
+                   const int32_t* k_slot) {
+    grp = g, hscene = scene;
+    rows.resize(q1 - q0), cols.resize(k1 - k0), hrows.resize(q1 - q0), hcols.resize(k1 - k0);
+    for (int64_t r = q0; r < q1; ++r) rows[r - q0] = static_cast<int32_t>(r), hrows[r - q0] = q_slot[r];
+    for (int64_t j = k0; j < k1; ++j) cols[j - k0] = static_cast<int32_t>(j), hcols[j - k0] = k_slot[j];
+    pad_bias();
+    for (size_t r = 0; r < rows.size(); ++r) {
+      float* b = bias.data() + r * Kp;
+      std::fill(b, b + Kc, 0.f);
+      std::fill(b + Kc, b + Kp, -3.0e38f);
+    }
+  }
 };
 
 // keep[r * Kp + j] = 1 / (1 - rate) or 0 from the hash of the probability's flat index in
-// the uncompacted (N, H, Q, K) tensor, as model/dropout.py draws it.
+// the padded tensor, as model/dropout.py draws it.
 template <int R>
-inline void keep_rows(const Common& c, const Scene& S, const uint64_t* flat_rows, float* __restrict keep) {
-  const int32_t* __restrict cols = S.cols.data();
+inline void keep_rows(const Common& c, const Scene& S, const uint64_t* hash_rows, float* __restrict keep) {
+  const int32_t* __restrict cols = S.hcols.data();
+  const int64_t Kc = S.Kc, Kp = S.Kp;  // locals: through the references GCC left the loop scalar
+  const uint32_t s0 = c.s0, s1 = c.s1, thr = c.thr;
+  const float scale = c.inv_keep;
   for (int r = 0; r < R; ++r) {
-    const uint64_t base = flat_rows[r] * static_cast<uint64_t>(c.K);
-    float* k = keep + r * S.Kp;
+    const uint32_t base = static_cast<uint32_t>(hash_rows[r] * static_cast<uint64_t>(c.kpad));
+    float* __restrict k = keep + r * Kp;
 #pragma omp simd
-    for (int64_t j = 0; j < S.Kc; ++j) {
-      const uint32_t bits = fmix32(fmix32(static_cast<uint32_t>(base + cols[j]) * 0x9E3779B9u + c.s0) ^ c.s1);
-      k[j] = bits >= c.thr ? c.inv_keep : 0.f;
+    for (int64_t j = 0; j < Kc; ++j) {
+      const uint32_t bits = fmix32(fmix32((base + static_cast<uint32_t>(cols[j])) * 0x9E3779B9u + s0) ^ s1);
+      k[j] = bits >= thr ? scale : 0.f;
     }
-    for (int64_t j = S.Kc; j < S.Kp; ++j) k[j] = 0.f;
+    for (int64_t j = Kc; j < Kp; ++j) k[j] = 0.f;
   }
 }
 
-// (n, h)'s scene keys transposed and zero-padded: dst (16, Kp) from src (N, K, H, 16).
-void transpose_keys(const float* src, const Common& c, const Scene& S, int64_t n, int64_t h, float* dst) {
+// The scene's keys of head h transposed and zero-padded: dst (16, Kp) from src (N, K, H, 16).
+void transpose_keys(const float* src, const Common& c, const Scene& S, int64_t h, float* dst) {
   std::fill(dst, dst + 16 * S.Kp, 0.f);
   for (int64_t j = 0; j < S.Kc; ++j) {
-    const float* x = src + ((n * c.K + S.cols[j]) * c.H + h) * 16;
+    const float* x = src + ((S.grp * c.K + S.cols[j]) * c.H + h) * 16;
     for (int d = 0; d < 16; ++d) dst[d * S.Kp + j] = x[d];
   }
 }
 
-void gather_rows(const float* src, const Common& c, const Scene& S, int64_t n, int64_t h, float* dst) {  // (Kc, 16)
-  for (int64_t j = 0; j < S.Kc; ++j) std::memcpy(dst + 16 * j, src + ((n * c.K + S.cols[j]) * c.H + h) * 16, 64);
+void gather_rows(const float* src, const Common& c, const Scene& S, int64_t h, float* dst) {  // (Kc, 16)
+  for (int64_t j = 0; j < S.Kc; ++j) std::memcpy(dst + 16 * j, src + ((S.grp * c.K + S.cols[j]) * c.H + h) * 16, 64);
 }
 
-// Scene rows t .. t + R - 1: their query indices' offsets into (N, Q, H, 16) and their flat
-// row indices into (N, H, Q).
+// Scene rows t .. t + R - 1 of head h: their offsets into (N, Q, H, 16), their indices into
+// the (N, H, Q) row statistics, and their rows of the hashed dropout tensor.
 template <int R>
-inline void row_index(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, int64_t* at,
-                      uint64_t* flat) {
+inline void row_index(const Common& c, const Scene& S, int64_t h, size_t t, int64_t* at, int64_t* stat,
+                      uint64_t* hash) {
   for (int r = 0; r < R; ++r) {
     const int64_t q = S.rows[t + r];
-    at[r] = ((n * c.Q + q) * c.H + h) * 16;
-    flat[r] = static_cast<uint64_t>((n * c.H + h) * c.Q + q);
+    at[r] = ((S.grp * c.Q + q) * c.H + h) * 16;
+    stat[r] = (S.grp * c.H + h) * c.Q + q;
+    hash[r] = static_cast<uint64_t>((S.hscene * c.H + h) * c.qpad + S.hrows[t + r]);
   }
 }
 
 template <int R>
-void forward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, const float* qp,
-                  const float* kT, const float* vc, float* s, float* keep, float* out, float* mx, float* sm) {
-  int64_t at[R];
-  uint64_t flat[R];
-  row_index<R>(c, S, n, h, t, at, flat);
+__attribute__((noinline)) void forward_rows(const Common& c, const Scene& S, int64_t h, size_t t, const float* qp, const float* kT,
+                  const float* vc, float* s, float* keep, float* out, float* mx, float* sm) {
+  int64_t at[R], stat[R];
+  uint64_t hash[R];
+  row_index<R>(c, S, h, t, at, stat, hash);
   alignas(64) float qs[R * 16];
   for (int r = 0; r < R; ++r)
     for (int d = 0; d < 16; ++d) qs[r * 16 + d] = qp[at[r] + d] * c.qscale;
@@ -252,7 +284,7 @@ void forward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t 
   float m[R], l[R];
   softmax_rows<R>(s, S.bias.data() + t * S.Kp, S.Kp, m, l, false);
   if (c.drop) {
-    keep_rows<R>(c, S, flat, keep);
+    keep_rows<R>(c, S, hash, keep);
 #pragma omp simd
     for (int64_t j = 0; j < R * S.Kp; ++j) s[j] *= keep[j];
   }
@@ -260,18 +292,18 @@ void forward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t 
   weighted_rows<R>(s, S.Kp, vc, S.Kc, o);
   for (int r = 0; r < R; ++r) {
     _mm512_storeu_ps(out + at[r], o[r]);
-    mx[flat[r]] = m[r];
-    sm[flat[r]] = l[r];
+    mx[stat[r]] = m[r];
+    sm[stat[r]] = l[r];
   }
 }
 
 template <int R>
-void backward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t t, const float* qp,
-                   const float* gp, const float* mxp, const float* smp, const float* kT, const float* vT,
-                   const float* kc, float* p, float* keep, float* dp, float* dkh, float* dvh, float* dq) {
-  int64_t at[R];
-  uint64_t flat[R];
-  row_index<R>(c, S, n, h, t, at, flat);
+__attribute__((noinline)) void backward_rows(const Common& c, const Scene& S, int64_t h, size_t t, const float* qp, const float* gp,
+                   const float* mxp, const float* smp, const float* kT, const float* vT, const float* kc, float* p,
+                   float* keep, float* dp, float* dkh, float* dvh, float* dq) {
+  int64_t at[R], stat[R];
+  uint64_t hash[R];
+  row_index<R>(c, S, h, t, at, stat, hash);
   const int64_t Kp = S.Kp;
   alignas(64) float qs[R * 16], gs[R * 16];
   __m512 qv[R], gv[R];
@@ -281,12 +313,12 @@ void backward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t
     std::memcpy(gs + r * 16, gp + at[r], 64);
     qv[r] = _mm512_loadu_ps(qp + at[r]);
     gv[r] = _mm512_loadu_ps(gp + at[r]);
-    m[r] = mxp[flat[r]];
-    l[r] = smp[flat[r]];
+    m[r] = mxp[stat[r]];
+    l[r] = smp[stat[r]];
   }
   dots<R>(qs, kT, Kp, p);
   softmax_rows<R>(p, S.bias.data() + t * Kp, Kp, m, l, true);
-  if (c.drop) keep_rows<R>(c, S, flat, keep);
+  if (c.drop) keep_rows<R>(c, S, hash, keep);
   if (c.drop) {  // dv_j += (p keep)_rj g_r, with dp as scratch for p keep
 #pragma omp simd
     for (int64_t j = 0; j < R * Kp; ++j) dp[j] = p[j] * keep[j];
@@ -314,9 +346,95 @@ void backward_rows(const Common& c, const Scene& S, int64_t n, int64_t h, size_t
   add_outer<R>(dp, Kp, qv, S.Kc, dkh);
 }
 
-}  // namespace
-
 constexpr int kRows = 4;  // query rows per tile
+
+struct Forward {
+  const Common& c;
+  const float *q, *k, *v;
+  float *out, *mx, *sm;
+  std::vector<float> kT, vc, s, keep;
+
+  void zero() {  // queries without a key keep these
+    std::fill(out, out + c.N * c.Q * c.H * 16, 0.f);
+    std::fill(mx, mx + c.N * c.H * c.Q, 0.f);
+    std::fill(sm, sm + c.N * c.H * c.Q, 1.f);
+  }
+
+  void scene(const Scene& S) {
+    if (S.rows.empty()) return;
+    kT.resize(16 * S.Kp), vc.resize(16 * S.Kc), s.resize(kRows * S.Kp), keep.resize(kRows * S.Kp);
+    for (int64_t h = 0; h < c.H; ++h) {
+      transpose_keys(k, c, S, h, kT.data());
+      gather_rows(v, c, S, h, vc.data());
+      size_t t = 0;
+      for (; t + kRows <= S.rows.size(); t += kRows)
+        forward_rows<kRows>(c, S, h, t, q, kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
+      for (; t < S.rows.size(); ++t)
+        forward_rows<1>(c, S, h, t, q, kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
+    }
+  }
+};
+
+struct Backward {
+  const Common& c;
+  const float *q, *k, *v, *mx, *sm, *g;
+  float *dq, *dk, *dv;
+  std::vector<float> kT, vT, kc, p, keep, dp, dkh, dvh;
+
+  void zero() {
+    std::fill(dq, dq + c.N * c.Q * c.H * 16, 0.f);
+    std::fill(dk, dk + c.N * c.K * c.H * 16, 0.f);
+    std::fill(dv, dv + c.N * c.K * c.H * 16, 0.f);
+  }
+
+  void scene(const Scene& S) {
+    if (S.rows.empty()) return;
+    kT.resize(16 * S.Kp), vT.resize(16 * S.Kp), kc.resize(16 * S.Kc), p.resize(kRows * S.Kp),
+        keep.resize(kRows * S.Kp), dp.resize(kRows * S.Kp), dkh.resize(16 * S.Kc), dvh.resize(16 * S.Kc);
+    for (int64_t h = 0; h < c.H; ++h) {
+      transpose_keys(k, c, S, h, kT.data());
+      transpose_keys(v, c, S, h, vT.data());
+      gather_rows(k, c, S, h, kc.data());
+      std::fill(dkh.begin(), dkh.end(), 0.f);
+      std::fill(dvh.begin(), dvh.end(), 0.f);
+      size_t t = 0;
+      for (; t + kRows <= S.rows.size(); t += kRows)
+        backward_rows<kRows>(c, S, h, t, q, g, mx, sm, kT.data(), vT.data(), kc.data(), p.data(), keep.data(),
+                             dp.data(), dkh.data(), dvh.data(), dq);
+      for (; t < S.rows.size(); ++t)
+        backward_rows<1>(c, S, h, t, q, g, mx, sm, kT.data(), vT.data(), kc.data(), p.data(), keep.data(),
+                         dp.data(), dkh.data(), dvh.data(), dq);
+      for (int64_t j = 0; j < S.Kc; ++j) {
+        std::memcpy(dk + ((S.grp * c.K + S.cols[j]) * c.H + h) * 16, dkh.data() + 16 * j, 64);
+        std::memcpy(dv + ((S.grp * c.K + S.cols[j]) * c.H + h) * 16, dvh.data() + 16 * j, 64);
+      }
+    }
+  }
+};
+
+// The scenes of a ragged call: per group g, the packed query and key rows are sorted by
+// scene (ids 0 .. scenes - 1; larger ids are unused slots).
+template <class Run>
+void each_ragged_scene(const Common& c, int64_t scenes, const int32_t* q_scene, const int32_t* k_scene,
+                       const int32_t* q_slot, const int32_t* k_slot, Run& run) {
+  Scene S;
+  for (int64_t g = 0; g < c.N; ++g) {
+    const int32_t *qs = q_scene + g * c.Q, *ks = k_scene + g * c.K;
+    int64_t q0 = 0, k0 = 0;
+    for (int64_t s = 0; s < scenes; ++s) {
+      int64_t q1 = q0, k1 = k0;
+      while (q1 < c.Q && qs[q1] == s) ++q1;
+      while (k1 < c.K && ks[k1] == s) ++k1;
+      if (q1 > q0 && k1 > k0) {
+        S.from_ranges(g, g * scenes + s, q0, q1, k0, k1, q_slot + g * c.Q, k_slot + g * c.K);
+        run.scene(S);
+      }
+      q0 = q1, k0 = k1;
+    }
+  }
+}
+
+}  // namespace
 
 static ffi::Error AttnForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
                               ffi::Buffer<ffi::PRED> mask, ffi::Buffer<ffi::U32> seeds, float rate, bool train,
@@ -325,25 +443,13 @@ static ffi::Error AttnForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, 
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
   const Common c = common(D, seeds, rate, train);
-  float *out = ctx->typed_data(), *mx = row_max->typed_data(), *sm = row_sum->typed_data();
-  std::fill(out, out + c.N * c.Q * c.H * 16, 0.f);  // queries without a key keep these
-  std::fill(mx, mx + c.N * c.H * c.Q, 0.f);
-  std::fill(sm, sm + c.N * c.H * c.Q, 1.f);
+  Forward run{c, q.typed_data(), k.typed_data(), v.typed_data(), ctx->typed_data(), row_max->typed_data(),
+              row_sum->typed_data()};
+  run.zero();
   Scene S;
-  std::vector<float> kT, vc, s, keep;
   for (int64_t n = 0; n < c.N; ++n) {
-    S.scan(mask.typed_data() + n * c.Q * c.K, c.Q, c.K);
-    if (S.rows.empty()) continue;
-    kT.resize(16 * S.Kp), vc.resize(16 * S.Kc), s.resize(kRows * S.Kp), keep.resize(kRows * S.Kp);
-    for (int64_t h = 0; h < c.H; ++h) {
-      transpose_keys(k.typed_data(), c, S, n, h, kT.data());
-      gather_rows(v.typed_data(), c, S, n, h, vc.data());
-      size_t t = 0;
-      for (; t + kRows <= S.rows.size(); t += kRows)
-        forward_rows<kRows>(c, S, n, h, t, q.typed_data(), kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
-      for (; t < S.rows.size(); ++t)
-        forward_rows<1>(c, S, n, h, t, q.typed_data(), kT.data(), vc.data(), s.data(), keep.data(), out, mx, sm);
-    }
+    S.from_mask(mask.typed_data(), n, c.Q, c.K);
+    run.scene(S);
   }
   return ffi::Error::Success();
 }
@@ -356,38 +462,59 @@ static ffi::Error AttnBackward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k,
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
   const Common c = common(D, seeds, rate, train);
-  float *dqp = dq->typed_data(), *dkp = dk->typed_data(), *dvp = dv->typed_data();
-  std::fill(dqp, dqp + c.N * c.Q * c.H * 16, 0.f);
-  std::fill(dkp, dkp + c.N * c.K * c.H * 16, 0.f);
-  std::fill(dvp, dvp + c.N * c.K * c.H * 16, 0.f);
+  Backward run{c, q.typed_data(), k.typed_data(), v.typed_data(), row_max.typed_data(), row_sum.typed_data(),
+               dctx.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data()};
+  run.zero();
   Scene S;
-  std::vector<float> kT, vT, kc, p, keep, dp, dkh, dvh;
   for (int64_t n = 0; n < c.N; ++n) {
-    S.scan(mask.typed_data() + n * c.Q * c.K, c.Q, c.K);
-    if (S.rows.empty()) continue;
-    kT.resize(16 * S.Kp), vT.resize(16 * S.Kp), kc.resize(16 * S.Kc), p.resize(kRows * S.Kp),
-        keep.resize(kRows * S.Kp), dp.resize(kRows * S.Kp), dkh.resize(16 * S.Kc), dvh.resize(16 * S.Kc);
-    for (int64_t h = 0; h < c.H; ++h) {
-      transpose_keys(k.typed_data(), c, S, n, h, kT.data());
-      transpose_keys(v.typed_data(), c, S, n, h, vT.data());
-      gather_rows(k.typed_data(), c, S, n, h, kc.data());
-      std::fill(dkh.begin(), dkh.end(), 0.f);
-      std::fill(dvh.begin(), dvh.end(), 0.f);
-      size_t t = 0;
-      for (; t + kRows <= S.rows.size(); t += kRows)
-        backward_rows<kRows>(c, S, n, h, t, q.typed_data(), dctx.typed_data(), row_max.typed_data(),
-                             row_sum.typed_data(), kT.data(), vT.data(), kc.data(), p.data(), keep.data(), dp.data(),
-                             dkh.data(), dvh.data(), dqp);
-      for (; t < S.rows.size(); ++t)
-        backward_rows<1>(c, S, n, h, t, q.typed_data(), dctx.typed_data(), row_max.typed_data(),
-                         row_sum.typed_data(), kT.data(), vT.data(), kc.data(), p.data(), keep.data(), dp.data(),
-                         dkh.data(), dvh.data(), dqp);
-      for (int64_t j = 0; j < S.Kc; ++j) {
-        std::memcpy(dkp + ((n * c.K + S.cols[j]) * c.H + h) * 16, dkh.data() + 16 * j, 64);
-        std::memcpy(dvp + ((n * c.K + S.cols[j]) * c.H + h) * 16, dvh.data() + 16 * j, 64);
-      }
-    }
+    S.from_mask(mask.typed_data(), n, c.Q, c.K);
+    run.scene(S);
   }
+  return ffi::Error::Success();
+}
+
+// Ragged: q (G, nQ, H, 16), k and v (G, nK, H, 16) packed rows of `scenes` scenes per group,
+// q_scene (G, nQ) and k_scene (G, nK) their scene ids (sorted), q_slot and k_slot their
+// slots in the padded scenes of qpad and kpad rows (for the dropout hash).
+Common ragged_common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, bool train, int64_t qpad,
+                     int64_t kpad) {
+  Common c = common(D, seeds, rate, train);
+  c.qpad = qpad, c.kpad = kpad;
+  return c;
+}
+
+static ffi::Error RaggedForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+                                ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene,
+                                ffi::Buffer<ffi::S32> q_slot, ffi::Buffer<ffi::S32> k_slot,
+                                ffi::Buffer<ffi::U32> seeds, int64_t scenes, int64_t qpad, int64_t kpad, float rate,
+                                bool train, ffi::ResultBuffer<ffi::F32> ctx, ffi::ResultBuffer<ffi::F32> row_max,
+                                ffi::ResultBuffer<ffi::F32> row_sum) {
+  const Dims D = dims_of(q, k);
+  if (auto e = check(D); e.failure()) return e;
+  const Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  Forward run{c, q.typed_data(), k.typed_data(), v.typed_data(), ctx->typed_data(), row_max->typed_data(),
+              row_sum->typed_data()};
+  run.zero();
+  each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(), k_slot.typed_data(),
+                    run);
+  return ffi::Error::Success();
+}
+
+static ffi::Error RaggedBackward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+                                 ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene,
+                                 ffi::Buffer<ffi::S32> q_slot, ffi::Buffer<ffi::S32> k_slot,
+                                 ffi::Buffer<ffi::U32> seeds, ffi::Buffer<ffi::F32> row_max,
+                                 ffi::Buffer<ffi::F32> row_sum, ffi::Buffer<ffi::F32> dctx, int64_t scenes,
+                                 int64_t qpad, int64_t kpad, float rate, bool train, ffi::ResultBuffer<ffi::F32> dq,
+                                 ffi::ResultBuffer<ffi::F32> dk, ffi::ResultBuffer<ffi::F32> dv) {
+  const Dims D = dims_of(q, k);
+  if (auto e = check(D); e.failure()) return e;
+  const Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  Backward run{c, q.typed_data(), k.typed_data(), v.typed_data(), row_max.typed_data(), row_sum.typed_data(),
+               dctx.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data()};
+  run.zero();
+  each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(), k_slot.typed_data(),
+                    run);
   return ffi::Error::Success();
 }
 
@@ -414,6 +541,47 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptAttnBackward, AttnBackward,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("rate")
+                                  .Attr<bool>("train")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptRaggedAttnForward, RaggedForward,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Attr<int64_t>("scenes")
+                                  .Attr<int64_t>("qpad")
+                                  .Attr<int64_t>("kpad")
+                                  .Attr<float>("rate")
+                                  .Attr<bool>("train")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptRaggedAttnBackward, RaggedBackward,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("scenes")
+                                  .Attr<int64_t>("qpad")
+                                  .Attr<int64_t>("kpad")
                                   .Attr<float>("rate")
                                   .Attr<bool>("train")
                                   .Ret<ffi::Buffer<ffi::F32>>()

@@ -4,7 +4,9 @@ All modules act on trailing axes, so the model takes a batch with any leading ba
 (including none: a single scene), and `jax.vmap` over scenes equals the batched call.
 
 `pack` (static, from `PackBudget.of(batch)` on the host) runs the subgraphs on the real
-vectors only (model/subgraph.py); the result is the same function as the dense call.
+vectors only (model/subgraph.py); the result is the same function as the dense call. With
+`model.cpu_kernels`, its row budgets (`PackBudget.of(batch, rows=True)`) run the
+interaction on the real agents and lanes only (model/interaction.py).
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import flax.linen as nn
 import jax
+import numpy as np
 
 from adapt_jax.batch import Batch
 from adapt_jax.model.decoder import TrajectoryDecoder
@@ -61,21 +64,33 @@ class ModelOutput(NamedTuple):
 
 
 class PackBudget(NamedTuple):
-    """Static packing sizes of one batch: (groups, vector slots per group) per subgraph."""
+    """Static packing sizes of one batch: (groups, vector slots per group) per subgraph, and
+    (groups, rows per group) of real agents and lanes for the interaction (None: padded)."""
 
     agents: Pack
     lanes: Pack
+    agent_rows: Optional[Pack] = None
+    lane_rows: Optional[Pack] = None
 
     @classmethod
-    def of(cls, batch: Batch, groups: int = 1, microbatches: int = 1) -> "PackBudget":
+    def of(cls, batch: Batch, groups: int = 1, microbatches: int = 1, rows: bool = False) -> "PackBudget":
         """From a host (numpy) batch; `groups` = the number of devices the batch is split on,
-        `microbatches` = the number of slices a train step accumulates gradients over."""
-        return cls(pack_budget(batch.agent_vector_mask, groups, microbatches),
+        `microbatches` = the number of slices a train step accumulates gradients over; `rows`:
+        also the interaction's row budgets (used by the C++ kernels)."""
+        vectors = (pack_budget(batch.agent_vector_mask, groups, microbatches),
                    pack_budget(batch.lane_vector_mask, groups, microbatches))
+        if not rows:
+            return cls(*vectors)
+        return cls(*vectors, pack_budget(np.asarray(batch.agent_mask)[..., None], groups, microbatches),
+                   pack_budget(np.asarray(batch.lane_mask)[..., None], groups, microbatches))
 
     def per_device(self) -> "PackBudget":
         """The budget of one device's rows (one group), for code under `jax.shard_map`."""
-        return PackBudget(*((1, n) for _, n in self))
+        return PackBudget(*(None if p is None else (1, p[1]) for p in self))
+
+    def merge(self, other: "PackBudget") -> "PackBudget":
+        """The elementwise max (a budget missing in one is the other's)."""
+        return PackBudget(*(b if a is None else a if b is None else max(a, b) for a, b in zip(self, other)))
 
 
 _AUTO = object()
@@ -92,27 +107,30 @@ class PackedStep:
     saved with training checkpoints through `floor` / `set_floor` so that a resumed run uses
     the budgets the uninterrupted one would)."""
 
-    def __init__(self, fn: Callable, groups: int = 1, enabled: bool = True, microbatches: int = 1):
+    def __init__(self, fn: Callable, groups: int = 1, enabled: bool = True, microbatches: int = 1,
+                 rows: bool = False):
         self.fn, self.groups, self.enabled, self.microbatches = fn, groups, enabled, microbatches
+        self.rows = rows  # also the interaction's row budgets (a model with cpu_kernels)
         self._floor: dict[tuple, PackBudget] = {}
 
     def pack_for(self, batch: Batch) -> Optional[PackBudget]:
         if not self.enabled:
             return None
-        need = PackBudget.of(batch, self.groups, self.microbatches)
+        need = PackBudget.of(batch, self.groups, self.microbatches, self.rows)
         key = tuple(batch.agent_vector_mask.shape) + tuple(batch.lane_vector_mask.shape)
         old = self._floor.get(key)
         if old is not None:
-            need = PackBudget(*(max(a, b) for a, b in zip(need, old)))
+            need = need.merge(old if self.rows else PackBudget(old.agents, old.lanes))
         self._floor[key] = need
         return need
 
     def floor(self) -> list:
-        """The high-water marks as JSON-able [[shape...], [[G, n], [G, n]]] pairs."""
-        return [[list(k), [list(v.agents), list(v.lanes)]] for k, v in sorted(self._floor.items())]
+        """The high-water marks as JSON-able [[shape...], [[G, n], [G, n], ...]] pairs (the
+        row budgets, when present, after the vector budgets)."""
+        return [[list(k), [list(p) for p in v if p is not None]] for k, v in sorted(self._floor.items())]
 
     def set_floor(self, floor: Optional[list]) -> None:
-        self._floor = {tuple(k): PackBudget(tuple(a), tuple(l)) for k, (a, l) in (floor or [])}
+        self._floor = {tuple(k): PackBudget(*(tuple(p) for p in packs)) for k, packs in (floor or [])}
 
     def __call__(self, *args, pack: Any = _AUTO):
         return self.fn(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)
@@ -150,6 +168,9 @@ class ADAPT(nn.Module):
                                pack and pack.agents)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask,
                                    pack and pack.lanes)  # (..., L, D)
+        rows = None
+        if pack is not None and pack.agent_rows is not None:
+            rows = (pack.agent_rows, pack.lane_rows)
         agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask,
-                                            deterministic)
+                                            deterministic, rows)
         return ModelOutput(*self.trajectory_decoder(agents, batch.meta))

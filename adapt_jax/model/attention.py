@@ -28,9 +28,10 @@ class MultiHeadAttention(nn.Module):
     kernel: bool = False  # the core (scores ... values) and weight gradients in C++ (adapt_jax.kernels)
 
     @nn.compact
-    def __call__(self, q_in: jax.Array, kv_in: jax.Array, mask: jax.Array,
-                 deterministic: bool = True) -> jax.Array:
-        """q_in (..., Q, D), kv_in (..., K, D), mask (..., Q, K) bool -> (..., Q, D)."""
+    def __call__(self, q_in: jax.Array, kv_in: jax.Array, mask, deterministic: bool = True) -> jax.Array:
+        """q_in (..., Q, D), kv_in (..., K, D), mask (..., Q, K) bool -> (..., Q, D); or, with
+        `kernel`, packed rows q_in (G, nQ, D), kv_in (G, nK, D) and mask a pair of
+        `PackedRows` (queries', keys'): all pairs of one scene attend."""
         H, dh = self.num_heads, self.hidden // self.num_heads
         if self.is_initializing() or self.has_variable("official", "key_bias"):
             self.variable("official", "key_bias", jnp.zeros, (self.hidden,))
@@ -44,6 +45,9 @@ class MultiHeadAttention(nn.Module):
         q = heads(dense("query")(q_in))
         k = heads(dense("key", use_bias=False)(kv_in))
         v = heads(dense("value")(kv_in))
+        if isinstance(mask, tuple):  # packed rows: the kernel gives rows without keys 0
+            ctx = self._ragged_core(q, k, v, *mask, deterministic).reshape(*q.shape[:-2], self.hidden)
+            return dense("last_projection")(ctx)
         has_key = jnp.any(mask, axis=-1)  # (..., Q)
         if self.kernel:
             ctx = self._kernel_core(q, k, v, mask, deterministic)
@@ -80,6 +84,17 @@ class MultiHeadAttention(nn.Module):
                                      float(self.dropout), train)
         return ctx.reshape(*lead, Q, H, dh)
 
+    def _ragged_core(self, q, k, v, q_rows, k_rows, deterministic):
+        """`_kernel_core` on packed rows, (G, nQ, H, dh), (G, nK, H, dh) x 2 -> (G, nQ, H, dh),
+        with the dropout masks of the padded call."""
+        from adapt_jax import kernels
+        from adapt_jax.model.dropout import hash_seeds
+
+        train = not deterministic and self.dropout > 0.0
+        seeds = hash_seeds(_DropoutKey(name="dropout")()) if train else jnp.zeros((2,), jnp.uint32)
+        return kernels.ragged_attention_core(q, k, v, q_rows.scene, k_rows.scene, q_rows.slot, k_rows.slot, seeds,
+                                             q_rows.scenes, q_rows.pad, k_rows.pad, float(self.dropout), train)
+
 
 class _DropoutKey(nn.Module):
     """Named "dropout" in place of the Dropout module: its key from the "dropout" stream."""
@@ -98,8 +113,7 @@ class AttentionBlock(nn.Module):
     kernels: bool = False  # C++ attention core and LayerNorms (model.cpu_kernels)
 
     @nn.compact
-    def __call__(self, query: jax.Array, key_value: jax.Array, mask: jax.Array,
-                 deterministic: bool = True) -> jax.Array:
+    def __call__(self, query: jax.Array, key_value: jax.Array, mask, deterministic: bool = True) -> jax.Array:
         attn = MultiHeadAttention(self.hidden, self.num_heads, self.dropout, self.kernels,
                                   name="multiheadattention")
         query = layer_norm("norm1", self.kernels)(attn(query, key_value, mask, deterministic) + query)

@@ -4,11 +4,21 @@ agent→agent (AA) attention blocks.
 "iterative" (ADAPT): for each of `depth` rounds, LA, LL, AL, AA in that order.
 "sequential" (LaneGCN-style ablation): LA `depth` times, then LL, AL, AA likewise.
 Names read query←key: LA updates lanes from agents. Only real×real pairs of one scene attend.
+
+With the C++ kernels and a row budget (`rows`, from `PackBudget`), the module runs on the
+real agents and lanes only: each group's rows are packed into a fixed budget, every dense
+layer and LayerNorm sees only those, and the attention pairs the rows of each scene. Real
+rows get the same values as on the padded tensors; padded slots come back as 0.
 """
 from __future__ import annotations
 
+import dataclasses
+from typing import Optional
+
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from adapt_jax.model.attention import AttentionBlock
 
@@ -18,6 +28,45 @@ ORDER = ("LA", "LL", "AL", "AA")
 def pair_mask(q_mask: jax.Array, k_mask: jax.Array) -> jax.Array:
     """(..., Q), (..., K) bool -> (..., Q, K) bool."""
     return q_mask[..., :, None] & k_mask[..., None, :]
+
+
+@dataclasses.dataclass(frozen=True)
+class PackedRows:
+    """The real rows of G groups of `scenes` padded scenes of `pad` slots, packed into a
+    budget of n rows per group: scene (G, n) int32, the row's scene in its group (`scenes` for
+    unused budget rows), ascending; slot (G, n) int32, its slot in the padded scene."""
+
+    scene: jax.Array
+    slot: jax.Array
+    scenes: int
+    pad: int
+
+
+def pack_rows(x: jax.Array, mask: jax.Array, G: int, n: int) -> tuple[jax.Array, PackedRows]:
+    """x (..., S, D), mask (..., S) -> the real rows (G, n, D) and where they came from."""
+    *lead, S, D = x.shape
+    B = int(np.prod(lead, dtype=np.int64))
+    if B % G:
+        raise ValueError(f"row pack: {B} scenes are not divisible into {G} groups")
+    flat = mask.reshape(G, B // G * S)
+    try:  # eager calls can check the budget (under jit it is the caller's contract)
+        short = int(np.max(np.sum(np.asarray(flat), axis=1))) > n
+    except jax.errors.TracerArrayConversionError:
+        short = False
+    if short:
+        raise ValueError(f"row pack budget n={n} is below the real row count of a group")
+    idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=flat.shape[1])[0])(flat)  # (G, n)
+    rows = jnp.take_along_axis(x.reshape(G, -1, D), idx[..., None], axis=1, mode="clip")
+    return rows, PackedRows((idx // S).astype(jnp.int32), (idx % S).astype(jnp.int32), B // G, S)
+
+
+def unpack_rows(rows: jax.Array, mask: jax.Array) -> jax.Array:
+    """`pack_rows`'s rows (G, n, D) back to (..., S, D) under mask (..., S); padded slots 0."""
+    G, D = rows.shape[0], rows.shape[-1]
+    flat = mask.reshape(G, -1)
+    pos = jnp.maximum(jnp.cumsum(flat, axis=1) - 1, 0)  # a real slot's row in the pack
+    out = jnp.take_along_axis(rows, pos[..., None], axis=1)
+    return jnp.where(flat[..., None], out, 0.0).reshape(*mask.shape, D)
 
 
 class InteractionModule(nn.Module):
@@ -35,11 +84,22 @@ class InteractionModule(nn.Module):
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 
     def __call__(self, agents: jax.Array, lanes: jax.Array, agent_mask: jax.Array,
-                 lane_mask: jax.Array, deterministic: bool = True):
-        """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes."""
+                 lane_mask: jax.Array, deterministic: bool = True,
+                 rows: Optional[tuple[tuple[int, int], tuple[int, int]]] = None):
+        """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes.
+        rows: ((G, n_agents), (G, n_lanes)) row budgets, used with `kernels`."""
+        if rows is not None and self.kernels:
+            (G, n_a), (G_l, n_l) = rows
+            pa, ra = pack_rows(agents, agent_mask, G, n_a)
+            pl, rl = pack_rows(lanes, lane_mask, G_l, n_l)
+            masks = dict(LA=(rl, ra), LL=(rl, rl), AL=(ra, rl), AA=(ra, ra))
+            pa, pl = self._run(pa, pl, masks, deterministic)
+            return unpack_rows(pa, agent_mask), unpack_rows(pl, lane_mask)
         masks = dict(LA=pair_mask(lane_mask, agent_mask), LL=pair_mask(lane_mask, lane_mask),
                      AL=pair_mask(agent_mask, lane_mask), AA=pair_mask(agent_mask, agent_mask))
+        return self._run(agents, lanes, masks, deterministic)
 
+    def _run(self, agents, lanes, masks, deterministic):
         def step(kind, layer, agents, lanes):
             block = getattr(self, kind)[layer]
             if kind == "LA":
