@@ -185,11 +185,12 @@ _DEVICES_SCRIPT = textwrap.dedent("""
                            pack=step.pack_for(batches[0]))
         assert len(traj.sharding.device_set) == mesh.devices.size
         preds[n] = (np.asarray(traj), np.asarray(probs))
+    real = np.asarray(batches[0].agent_mask)  # padded slots' outputs are not defined
     for n in preds:
         if n != 1:
-            out[f"predict_traj_diff_{{n}}"] = float(np.abs(preds[n][0] - preds[1][0]).max())
-            out[f"predict_prob_diff_{{n}}"] = float(np.abs(preds[n][1] - preds[1][1]).max())
-    out["predict_traj_scale"] = float(np.abs(preds[1][0]).max())
+            out[f"predict_traj_diff_{{n}}"] = float(np.abs(preds[n][0] - preds[1][0])[real].max())
+            out[f"predict_prob_diff_{{n}}"] = float(np.abs(preds[n][1] - preds[1][1])[real].max())
+    out["predict_traj_scale"] = float(np.abs(preds[1][0])[real].max())
     try:
         T.check_batch_size(6, T.make_mesh())
         out["error"] = None

@@ -6,7 +6,8 @@ All modules act on trailing axes, so the model takes a batch with any leading ba
 `pack` (static, from `PackBudget.of(batch)` on the host) runs the subgraphs on the real
 vectors only (model/subgraph.py); the result is the same function as the dense call. With
 `model.cpu_kernels`, its row budgets (`PackBudget.of(batch, rows=True)`) run the
-interaction on the real agents and lanes only (model/interaction.py).
+interaction on the real agents and lanes only (model/interaction.py). Outputs at padded
+agent slots are not defined (that path gives them zero features).
 """
 from __future__ import annotations
 
