@@ -6,8 +6,8 @@ All modules act on trailing axes, so the model takes a batch with any leading ba
 `pack` (static, from `PackBudget.of(batch)` on the host) runs the subgraphs on the real
 vectors only (model/subgraph.py); the result is the same function as the dense call. With
 `model.cpu_kernels`, its row budgets (`PackBudget.of(batch, rows=True)`) run the
-interaction on the real agents and lanes only (model/interaction.py). Outputs at padded
-agent slots are not defined (that path gives them zero features).
+interaction and the decoder on the real agents and lanes only (model/interaction.py).
+Outputs at padded agent slots are not defined (that path gives them zeros).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import numpy as np
 
 from adapt_jax.batch import Batch
 from adapt_jax.model.decoder import TrajectoryDecoder
-from adapt_jax.model.interaction import InteractionModule
+from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
 from adapt_jax.model.subgraph import Pack, PolylineSubgraph, pack_budget
 
 
@@ -169,9 +169,13 @@ class ADAPT(nn.Module):
                                pack and pack.agents)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask,
                                    pack and pack.lanes)  # (..., L, D)
-        rows = None
-        if pack is not None and pack.agent_rows is not None:
-            rows = (pack.agent_rows, pack.lane_rows)
+        if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
+            agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
+            lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)
+            agents, _ = self.interaction_module(agents, lanes, agent_rows, lane_rows, deterministic)
+            meta, _ = pack_rows(batch.meta, batch.agent_mask, *pack.agent_rows)
+            out = self.trajectory_decoder(agents, meta)
+            return ModelOutput(*(unpack_rows(o, batch.agent_mask) for o in out))
         agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask,
-                                            deterministic, rows)
+                                            deterministic)
         return ModelOutput(*self.trajectory_decoder(agents, batch.meta))

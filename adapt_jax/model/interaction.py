@@ -5,15 +5,14 @@ agent→agent (AA) attention blocks.
 "sequential" (LaneGCN-style ablation): LA `depth` times, then LL, AL, AA likewise.
 Names read query←key: LA updates lanes from agents. Only real×real pairs of one scene attend.
 
-With the C++ kernels and a row budget (`rows`, from `PackBudget`), the module runs on the
-real agents and lanes only: each group's rows are packed into a fixed budget, every dense
-layer and LayerNorm sees only those, and the attention pairs the rows of each scene. Real
-rows get the same values as on the padded tensors; padded slots come back as 0.
+With the C++ kernels the module also runs on packed rows (`pack_rows`, with the row budgets
+of `PackBudget`): the real agents and lanes of each group in a fixed budget, so that every
+dense layer and LayerNorm sees only those; the attention pairs the rows of each scene. Real
+rows get the values they get on the padded tensors.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import flax.linen as nn
 import jax
@@ -61,12 +60,13 @@ def pack_rows(x: jax.Array, mask: jax.Array, G: int, n: int) -> tuple[jax.Array,
 
 
 def unpack_rows(rows: jax.Array, mask: jax.Array) -> jax.Array:
-    """`pack_rows`'s rows (G, n, D) back to (..., S, D) under mask (..., S); padded slots 0."""
-    G, D = rows.shape[0], rows.shape[-1]
+    """`pack_rows`'s rows (G, n, ...) back to (..., S, ...) under mask (..., S); padded
+    slots 0."""
+    G, n, *feat = rows.shape
     flat = mask.reshape(G, -1)
     pos = jnp.maximum(jnp.cumsum(flat, axis=1) - 1, 0)  # a real slot's row in the pack
-    out = jnp.take_along_axis(rows, pos[..., None], axis=1)
-    return jnp.where(flat[..., None], out, 0.0).reshape(*mask.shape, D)
+    out = jnp.take_along_axis(rows.reshape(G, n, -1), pos[..., None], axis=1)
+    return jnp.where(flat[..., None], out, 0.0).reshape(*mask.shape, *feat)
 
 
 class InteractionModule(nn.Module):
@@ -83,18 +83,17 @@ class InteractionModule(nn.Module):
                     for _ in range(self.depth)]
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 
-    def __call__(self, agents: jax.Array, lanes: jax.Array, agent_mask: jax.Array,
-                 lane_mask: jax.Array, deterministic: bool = True,
-                 rows: Optional[tuple[tuple[int, int], tuple[int, int]]] = None):
-        """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes.
-        rows: ((G, n_agents), (G, n_lanes)) row budgets, used with `kernels`."""
-        if rows is not None and self.kernels:
-            (G, n_a), (G_l, n_l) = rows
-            pa, ra = pack_rows(agents, agent_mask, G, n_a)
-            pl, rl = pack_rows(lanes, lane_mask, G_l, n_l)
+    def __call__(self, agents: jax.Array, lanes: jax.Array, agent_mask, lane_mask,
+                 deterministic: bool = True):
+        """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes; or
+        (with `kernels`) packed rows agents (G, nA, D), lanes (G, nL, D) with their
+        `PackedRows` in place of the masks."""
+        if isinstance(agent_mask, PackedRows):
+            if not self.kernels:
+                raise ValueError("packed rows need the C++ kernels (model.cpu_kernels)")
+            ra, rl = agent_mask, lane_mask
             masks = dict(LA=(rl, ra), LL=(rl, rl), AL=(ra, rl), AA=(ra, ra))
-            pa, pl = self._run(pa, pl, masks, deterministic)
-            return unpack_rows(pa, agent_mask), unpack_rows(pl, lane_mask)
+            return self._run(agents, lanes, masks, deterministic)
         masks = dict(LA=pair_mask(lane_mask, agent_mask), LL=pair_mask(lane_mask, lane_mask),
                      AL=pair_mask(agent_mask, lane_mask), AA=pair_mask(agent_mask, agent_mask))
         return self._run(agents, lanes, masks, deterministic)
