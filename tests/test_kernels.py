@@ -95,8 +95,8 @@ def test_attention_kernel_matches_flax_attention_with_the_same_dropout(determini
 
 @pytest.mark.parametrize("packed", [None, 1, 2], ids=["padded", "rows-1-group", "rows-2-groups"])
 def test_model_with_cpu_kernels_computes_the_same_function(packed):
-    # packed: the interaction on the real rows (PackBudget row budgets of 1 or 2 groups), a
-    # scene without lanes among them
+    # packed: the interaction and decoder on the real rows (PackBudget row budgets of 1 or 2
+    # groups); a scene without lanes among them
     batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20), (4, 0), (1, 7)], pad=(2, 1, 3, 1))
     plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
     variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)

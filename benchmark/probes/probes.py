@@ -384,7 +384,7 @@ def bf16_step(args) -> None:
 
 def kernels(args) -> None:
     """The train step at --batch with the model as it is against `model.cpu_kernels`
-    (adapt_jax.kernels: C++ LayerNorms and attention cores), interleaved, medians of 9;
+    (adapt_jax.kernels), interleaved, medians of 9;
     first both variants' train-mode loss and gradient (same dropout masks) on 2 scenes. One
     device (run it under `taskset -c 0`), or with --flat 2 devices, both steps with
     `train.flat_all_reduce` (the kernels' steps use it anyway). --trace: the op time per
