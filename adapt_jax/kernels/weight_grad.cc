@@ -1,6 +1,6 @@
 // The weight gradient of a dense layer, dw = xᵀ g over rows (model.cpu_kernels, loaded by
 // adapt_jax/kernels/__init__.py): x (N, I), g (N, O) -> dw (I, O). XLA-CPU runs this
-// transposed product at about half the rate of the forward one; here blocks of 4 rows of dw
+// transposed product at about half the rate of the forward one; here blocks of 6 rows of dw
 // by 64 columns stay in AVX-512 registers over chunks of 128 rows of x and g.
 #include <algorithm>
 #include <cstdint>
@@ -44,47 +44,50 @@ inline void block(const float* __restrict x, const float* __restrict g, int64_t 
     }
 }
 
-// block<4, 4> with named accumulators: GCC kept a stack copy of the array version's
-// accumulators, stored on every row.
-inline void block44(const float* __restrict x, const float* __restrict g, int64_t I, int64_t O, int64_t n0,
-                    int64_t n1, int64_t i0, int64_t o0, float* __restrict dw) {
-#define ADAPT_ROW(r) __m512 a##r##0 = _mm512_setzero_ps(), a##r##1 = a##r##0, a##r##2 = a##r##0, a##r##3 = a##r##0;
-  ADAPT_ROW(0) ADAPT_ROW(1) ADAPT_ROW(2) ADAPT_ROW(3)
-#undef ADAPT_ROW
-  for (int64_t n = n0; n < n1; ++n) {
-    const float* gr = g + n * O + o0;
-    const __m512 g0 = _mm512_loadu_ps(gr), g1 = _mm512_loadu_ps(gr + 16), g2 = _mm512_loadu_ps(gr + 32),
-                 g3 = _mm512_loadu_ps(gr + 48);
-    const float* xr = x + n * I + i0;
-#define ADAPT_ROW(r)                            \
-  {                                             \
-    const __m512 b = _mm512_set1_ps(xr[r]);     \
-    a##r##0 = _mm512_fmadd_ps(b, g0, a##r##0);  \
-    a##r##1 = _mm512_fmadd_ps(b, g1, a##r##1);  \
-    a##r##2 = _mm512_fmadd_ps(b, g2, a##r##2);  \
-    a##r##3 = _mm512_fmadd_ps(b, g3, a##r##3);  \
+// R (4 or 6) rows of dw by 64 columns with named accumulators: GCC kept a stack copy of
+// the array version's accumulators and stored it on every row.
+#define ADAPT_ACC(r) __m512 a##r##0 = _mm512_setzero_ps(), a##r##1 = a##r##0, a##r##2 = a##r##0, a##r##3 = a##r##0;
+#define ADAPT_FMA(r)                           \
+  if (r < R) {                                 \
+    const __m512 b = _mm512_set1_ps(xr[r]);    \
+    a##r##0 = _mm512_fmadd_ps(b, g0, a##r##0); \
+    a##r##1 = _mm512_fmadd_ps(b, g1, a##r##1); \
+    a##r##2 = _mm512_fmadd_ps(b, g2, a##r##2); \
+    a##r##3 = _mm512_fmadd_ps(b, g3, a##r##3); \
   }
-    ADAPT_ROW(0) ADAPT_ROW(1) ADAPT_ROW(2) ADAPT_ROW(3)
-#undef ADAPT_ROW
-  }
-#define ADAPT_ROW(r)                                                         \
-  {                                                                          \
-    float* at = dw + (i0 + r) * O + o0;                                      \
+#define ADAPT_OUT(r)                                                             \
+  if (r < R) {                                                                   \
+    float* at = dw + (i0 + r) * O + o0;                                          \
     _mm512_storeu_ps(at, _mm512_add_ps(_mm512_loadu_ps(at), a##r##0));           \
     _mm512_storeu_ps(at + 16, _mm512_add_ps(_mm512_loadu_ps(at + 16), a##r##1)); \
     _mm512_storeu_ps(at + 32, _mm512_add_ps(_mm512_loadu_ps(at + 32), a##r##2)); \
     _mm512_storeu_ps(at + 48, _mm512_add_ps(_mm512_loadu_ps(at + 48), a##r##3)); \
   }
-  ADAPT_ROW(0) ADAPT_ROW(1) ADAPT_ROW(2) ADAPT_ROW(3)
-#undef ADAPT_ROW
+template <int R>
+inline void block64(const float* __restrict x, const float* __restrict g, int64_t I, int64_t O, int64_t n0,
+                    int64_t n1, int64_t i0, int64_t o0, float* __restrict dw) {
+  ADAPT_ACC(0) ADAPT_ACC(1) ADAPT_ACC(2) ADAPT_ACC(3) ADAPT_ACC(4) ADAPT_ACC(5)
+  for (int64_t n = n0; n < n1; ++n) {
+    const float* gr = g + n * O + o0;
+    const __m512 g0 = _mm512_loadu_ps(gr), g1 = _mm512_loadu_ps(gr + 16), g2 = _mm512_loadu_ps(gr + 32),
+                 g3 = _mm512_loadu_ps(gr + 48);
+    const float* xr = x + n * I + i0;
+    ADAPT_FMA(0) ADAPT_FMA(1) ADAPT_FMA(2) ADAPT_FMA(3) ADAPT_FMA(4) ADAPT_FMA(5)
+  }
+  ADAPT_OUT(0) ADAPT_OUT(1) ADAPT_OUT(2) ADAPT_OUT(3) ADAPT_OUT(4) ADAPT_OUT(5)
 }
+#undef ADAPT_ACC
+#undef ADAPT_FMA
+#undef ADAPT_OUT
 
 template <int NV>
 inline void columns(const float* x, const float* g, int64_t I, int64_t O, int64_t n0, int64_t n1, int64_t o0,
                     __mmask16 last, float* dw) {
   int64_t i = 0;
-  if (NV == 4 && last == 0xFFFF)
-    for (; i + 4 <= I; i += 4) block44(x, g, I, O, n0, n1, i, o0, dw);
+  if (NV == 4 && last == 0xFFFF) {
+    for (; i + 6 <= I; i += 6) block64<6>(x, g, I, O, n0, n1, i, o0, dw);
+    for (; i + 4 <= I; i += 4) block64<4>(x, g, I, O, n0, n1, i, o0, dw);
+  }
   for (; i + 4 <= I; i += 4) block<4, NV>(x, g, I, O, n0, n1, i, o0, last, dw);
   for (; i < I; ++i) block<1, NV>(x, g, I, O, n0, n1, i, o0, last, dw);
 }
