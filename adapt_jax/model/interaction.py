@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_jax.model.attention import AttentionBlock
+from adapt_jax.model.subgraph import check_budget
 
 ORDER = ("LA", "LL", "AL", "AA")
 
@@ -48,12 +49,7 @@ def pack_rows(x: jax.Array, mask: jax.Array, G: int, n: int) -> tuple[jax.Array,
     if B % G:
         raise ValueError(f"row pack: {B} scenes are not divisible into {G} groups")
     flat = mask.reshape(G, B // G * S)
-    try:  # eager calls can check the budget (under jit it is the caller's contract)
-        short = int(np.max(np.sum(np.asarray(flat), axis=1))) > n
-    except jax.errors.TracerArrayConversionError:
-        short = False
-    if short:
-        raise ValueError(f"row pack budget n={n} is below the real row count of a group")
+    check_budget(flat, n, "row")
     idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=flat.shape[1])[0])(flat)  # (G, n)
     rows = jnp.take_along_axis(x.reshape(G, -1, D), idx[..., None], axis=1, mode="clip")
     return rows, PackedRows((idx // S).astype(jnp.int32), (idx % S).astype(jnp.int32), B // G, S)

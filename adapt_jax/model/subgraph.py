@@ -46,6 +46,17 @@ def round_up_budget(n: int, minimum: int = 64) -> int:
     return int(math.ceil(n / 2**k) * 2**k)
 
 
+def check_budget(flat: jax.Array, n: int, what: str) -> None:
+    """Raise when a group of the (G, slots) mask has more than n real entries; eager calls
+    only (under jit the budget is the caller's contract)."""
+    try:
+        short = int(np.max(np.sum(np.asarray(flat), axis=1))) > n
+    except jax.errors.TracerArrayConversionError:
+        return
+    if short:
+        raise ValueError(f"pack budget n={n} is below the real {what} count of a group")
+
+
 def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1) -> Pack:
     """(G, n) for a host mask (B, P, V): n = the largest group's real-vector count, rounded
     up with `round_up_budget` (never above the group's dense size P·V·B/G). With
@@ -89,12 +100,7 @@ class PolylineSubgraph(nn.Module):
             raise ValueError(f"pack: {B} scenes are not divisible into {G} groups")
         S = B // G * P  # polylines per group; segment S collects the unused slots
         flat = mask.reshape(G, S * V)
-        try:  # eager calls can check the budget (under jit it is the caller's contract)
-            short = int(np.max(np.sum(np.asarray(flat), axis=1))) > n
-        except jax.errors.TracerArrayConversionError:
-            short = False
-        if short:
-            raise ValueError(f"pack budget n={n} is below the real vector count of a group")
+        check_budget(flat, n, "vector")
         idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
         x = jnp.take_along_axis(vectors.reshape(G, S * V, F), idx[..., None], axis=1, mode="clip")
         seg = idx // V  # (G, n) polyline id within the group, S for unused slots
