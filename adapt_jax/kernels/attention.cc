@@ -1,9 +1,10 @@
 // The attention core of adapt_jax/model/attention.py (scores, additive key mask, softmax,
 // hashed dropout of model/dropout.py, probabilities times values) as one forward and one
-// backward kernel (model.cpu_kernels, loaded by adapt_jax/kernels/__init__.py). Per head,
-// tiles of 4 query rows go through AVX-512 register blocks; the (Q, K) probabilities are
-// never stored: the backward pass recomputes them from the saved row max and sum. Head
-// width 16.
+// backward kernel (model.cpu_kernels, loaded by adapt_jax/kernels/__init__.py), on padded
+// scenes with a mask (AdaptAttn*) or on packed rows of scenes (AdaptRaggedAttn*). Each scene
+// runs over only its queries that see a key and its keys some query sees. Per head, tiles
+// of 4 query rows go through AVX-512 register blocks; the (Q, K) probabilities are never
+// stored: the backward pass recomputes them from the saved row max and sum. Head width 16.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
