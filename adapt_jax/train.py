@@ -224,6 +224,16 @@ def split_microbatches(batch: Batch, microbatches: int) -> Batch:
     return jax.tree.map(split, batch)
 
 
+def microbatch(batch: Batch, j: jax.Array, microbatches: int) -> Batch:
+    """`split_microbatches(batch, microbatches)[j]` for a traced j without building the
+    split: (B, ...) leaves -> (B/M, ...), a strided slice of one microbatch's rows (the
+    split's transpose would copy the whole batch, twice under `lax.scan`)."""
+    def take(x):
+        x = x.reshape(x.shape[0] // microbatches, microbatches, *x.shape[1:])
+        return jax.lax.dynamic_index_in_dim(x, j, axis=1, keepdims=False)
+    return jax.tree.map(take, batch)
+
+
 def merge_microbatches(tree: Any) -> Any:
     """The inverse of `split_microbatches`: (M, B/M, ...) leaves -> (B, ...)."""
     def merge(x):
@@ -258,14 +268,13 @@ def weighted_sums(loss_fn: Callable, params: Any, batch: Batch, rng: jax.Array, 
         (loss, (terms, w)), grads = grad_fn(params, batch, rng)
         return w, jax.tree.map(lambda x: w * x, (loss, terms)), jax.tree.map(lambda g: w * g, grads)
 
-    def body(acc, xs):
-        mb, j = xs
+    def body(acc, j):
+        mb = microbatch(batch, j, microbatches)
         (loss, (terms, w)), grads = grad_fn(params, mb, jax.random.fold_in(rng, j))
         return jax.tree.map(lambda a, g: a + w * g, acc, grads), (w, loss, terms)
 
     zeros = jax.tree.map(jnp.zeros_like, params)
-    grads, (w, loss, terms) = jax.lax.scan(body, zeros, (split_microbatches(batch, microbatches),
-                                                         jnp.arange(microbatches)))
+    grads, (w, loss, terms) = jax.lax.scan(body, zeros, jnp.arange(microbatches))
     return w.sum(), jax.tree.map(lambda x: (w * x).sum(), (loss, terms)), grads
 
 

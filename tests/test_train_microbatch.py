@@ -89,6 +89,9 @@ def test_split_puts_scene_i_m_plus_j_in_microbatch_j_and_merge_inverts_it():
     for j in range(4):
         np.testing.assert_array_equal(parts[j], x[j::4])
     np.testing.assert_array_equal(T.merge_microbatches({"x": parts})["x"], x)
+    take = jax.jit(T.microbatch, static_argnums=2)
+    for j in range(4):  # the scan's traced-index accessor takes the same rows
+        np.testing.assert_array_equal(take({"x": x}, jnp.int32(j), 4)["x"], x[j::4])
 
 
 def test_pack_budget_holds_every_microbatch_of_every_group():
