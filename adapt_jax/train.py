@@ -348,11 +348,15 @@ def make_train_step(model: ADAPT, tx: optax.GradientTransformation, schedule: op
             (loss, terms), grads = accumulated_value_and_grad(functools.partial(loss_fn, pack=pack),
                                                               state.params, batch, rng, microbatches)
         grad_norm = optax.tree.norm(grads)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
-        new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, state)
+
+        def update(state, grads):
+            updates, opt_state = tx.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
+            return state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+
+        # A branch, not a select over the state: the update runs only when finite, in place.
+        new = jax.lax.cond(finite, update, lambda state, _: state, state, grads)
         metrics = dict(loss=loss, loss_reg=terms["reg"], loss_cls=terms["cls"], loss_end=terms["end"],
                        grad_norm=grad_norm, lr=jnp.asarray(schedule(state.step), jnp.float32),
                        finite=finite)
