@@ -407,6 +407,18 @@ class JaxSystem:
         packs = [PackBudget.of(b, devices, micro, rows=self.model.config.cpu_kernels) for b in batches]
         return functools.reduce(PackBudget.merge, packs)
 
+    def train_batch(self, batch: Batch) -> Batch:
+        """The host batch as the project's training feeds it: its scenes evened out over the
+        step's devices and microbatches (`data.batching.balance_order`, which the training
+        loop's `PrefetchIterator(balance=)` applies before padding)."""
+        from adapt_jax.data.batching import balance_batch
+        from adapt_jax.model.subgraph import slot_groups
+
+        devices, micro = self.layout(batch.shape["B"])
+        if devices * micro == 1:
+            return batch
+        return balance_batch(batch, slot_groups(batch.shape["B"], devices, micro))
+
     def make_step(self, batch_size: int, dropout: bool = True):
         """The project's jitted train step `(state, batch, pack) -> (state, metrics)` for this
         batch size's layout; `dropout=False` is a profiling variant only."""
@@ -779,7 +791,8 @@ class Runner:
         entry: dict[str, Any] = dict(batch_size=len(scene_sets[0]), padded_shape=pad)
 
         def make(name, system):
-            return system.train_call([system.put(s if name == "official" else b)
+            own = getattr(system, "train_batch", lambda b: b)  # JAX: scenes balanced over devices
+            return system.train_call([system.put(s if name == "official" else own(b))
                                       for s, b in zip(scene_sets, batches)])
 
         label = f"train b{entry['batch_size']}"

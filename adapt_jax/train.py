@@ -635,8 +635,9 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     model, tx, step_fn, eval_step, init_fn = compiled_steps(cfg.model, _step_key(tc), mesh)
     state = init_state(model, tx, tc.seed, mesh, init_fn)
     drop_last = len(train_ds) >= tc.batch_size
+    balance = step_fn.slot_groups(tc.batch_size)  # scenes evened out over devices and microbatches
     it = PrefetchIterator(train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
-                          augment=make_augment(dc), prefetch=dc.prefetch)
+                          augment=make_augment(dc), prefetch=dc.prefetch, balance=balance)
     log = JsonlLog(workdir / "log.jsonl", enabled=primary)
     best: Optional[float] = None
     elapsed0 = 0.0
@@ -645,7 +646,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     if not resuming:
         _warm_pack_floor(step_fn, lambda: PrefetchIterator(
             train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
-            augment=make_augment(dc), prefetch=0))
+            augment=make_augment(dc), prefetch=0, balance=balance))
     if len(val_ds):
         _warm_pack_floor(eval_step, lambda: (b for b, _ in eval_batches(val_ds, tc.batch_size, spec)),
                          limit=None)

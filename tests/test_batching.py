@@ -185,6 +185,58 @@ def test_prefetch_iterator_order_state_restore():
         PrefetchIterator(ds, 4).restore(dict(epoch=0, index=6, seed=0))
 
 
+def _group_totals(counts, perm, groups):
+    return np.stack([counts[perm][groups == g].sum(0) for g in np.unique(groups)])
+
+
+def test_slot_groups_are_pack_budget_groups_and_balance_evens_them_out():
+    from adapt_jax.data.batching import balance_batch, balance_order, batch_counts
+    from adapt_jax.model.subgraph import pack_budget, round_up_budget, slot_groups
+
+    rng = np.random.default_rng(0)
+    B, G, M = 32, 2, 4
+    mask = rng.random((B, 30, 9)) < rng.random((B, 1, 1)) ** 2  # scenes of very different fill
+    groups = slot_groups(B, G, M)
+    assert np.bincount(groups).tolist() == [B // (G * M)] * (G * M)
+    need = max(mask[groups == g].sum() for g in range(G * M))  # the groups pack_budget counts
+    assert pack_budget(mask, G, M) == (G, min(round_up_budget(need), mask[0].size * B // (G * M)))
+
+    counts = np.stack([mask.reshape(B, -1).sum(1), mask.any(2).sum(1)], 1).astype(float)
+    perm = balance_order(counts, groups)
+    assert sorted(perm.tolist()) == list(range(B))  # a placement of every scene once
+    before, after = _group_totals(counts, np.arange(B), groups), _group_totals(counts, perm, groups)
+    assert np.all(after.max(0) <= before.max(0))
+    assert np.all(after.max(0) <= 1.15 * after.mean(0))  # near the mean: 1.0 is the best possible
+    assert np.array_equal(balance_order(counts, groups), perm)  # deterministic
+
+    batch = collate(vscenes(8, seed=3, lanes=(0, 30)), BucketSpec(agents=(16,), lanes=(32,)))
+    g2 = slot_groups(8, 2, 2)
+    moved = balance_batch(batch, g2)
+    p2 = balance_order(batch_counts(batch), g2)
+    for f in dataclasses.fields(batch):
+        np.testing.assert_array_equal(getattr(moved, f.name), np.asarray(getattr(batch, f.name))[p2])
+    with pytest.raises(ValueError, match="equal size"):
+        balance_order(np.ones((3, 1)), np.array([0, 0, 1]))
+
+
+def test_prefetch_iterator_balance_keeps_each_batch_scenes():
+    from adapt_jax.data.batching import balance_order, scene_counts
+    from adapt_jax.model.subgraph import slot_groups
+
+    ds = vscenes(16, seed=7, lanes=(0, 40))
+    spec = BucketSpec(agents=(16,), lanes=(64,))
+    groups = slot_groups(8, 2, 2)
+    plain = list(PrefetchIterator(ds, 8, spec, seed=2, epochs=1, with_scenes=True))
+    balanced = list(PrefetchIterator(ds, 8, spec, seed=2, epochs=1, with_scenes=True, balance=groups))
+    for (_, s0), (b1, s1) in zip(plain, balanced):
+        assert sorted(x.scenario_id for x in s0) == sorted(x.scenario_id for x in s1)
+        perm = balance_order(np.stack([scene_counts(x) for x in s0]), groups)
+        assert [x.scenario_id for x in s1] == [s0[i].scenario_id for i in perm]
+        assert_same_batch(b1, collate(s1, spec, 8))
+    with pytest.raises(ValueError, match="slots"):
+        PrefetchIterator(ds, 4, balance=groups)
+
+
 def test_prefetch_iterator_finite_epochs_and_errors():
     ds = vscenes(9, seed=6)
     it = PrefetchIterator(ds, 4, epochs=2, drop_last=True, shuffle=False, with_scenes=True)

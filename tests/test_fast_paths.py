@@ -82,18 +82,18 @@ def test_dropout_module_needs_the_rng_only_when_active():
 
 
 def test_round_up_budget_and_pack_budget():
-    assert [round_up_budget(n) for n in (1, 64, 65, 100, 1000, 1025, 10000)] == [64, 64, 80, 112, 1024, 1280, 10240]
+    assert [round_up_budget(n) for n in (1, 64, 65, 100, 1000, 1025, 10000)] == [64, 64, 72, 104, 1024, 1152, 10240]
     sizes = set()
     for n in range(1, 5000, 7):
         r = round_up_budget(n)
         sizes.add(r)
-        assert r >= n and (r <= 1.25 * n or r == 64)
-    assert len(sizes) == 26  # 64, 80, 96, 112, then 4 per octave: 128 ... 3584, 4096, 5120
+        assert r >= n and (r <= 1.125 * n or r == 64)
+    assert len(sizes) == 51  # 8 per octave from 64 to 4095 (64, 72, ..., 3840), then 4096, 4608, 5120
     mask = np.zeros((4, 30, 5), bool)  # 66 real vectors: 65 in scenes 0-1, 1 in scenes 2-3
     mask[0, 0, :5] = True
     mask[1, :, :2] = True
     mask[3, 2, :1] = True
-    assert pack_budget(mask, 1) == (1, 80) and pack_budget(mask, 2) == (2, 80)
+    assert pack_budget(mask, 1) == (1, 72) and pack_budget(mask, 2) == (2, 72)
     assert pack_budget(np.ones((2, 3, 5), bool), 1) == (1, 30)  # never above the dense size
     with pytest.raises(ValueError, match="divisible"):
         pack_budget(mask, 3)

@@ -149,6 +149,59 @@ def collate(
     return Batch(**out)
 
 
+def scene_counts(vs: VectorizedScene) -> np.ndarray:
+    """(4,) what one scene adds to a group's pack budgets: real agent vectors, lane
+    vectors, agents and lanes."""
+    a, l = np.asarray(vs.agent_vector_mask), np.asarray(vs.lane_vector_mask)
+    return np.array([a.sum(), l.sum(), a.any(axis=1).sum(), l.any(axis=1).sum()], np.float64)
+
+
+def batch_counts(batch: Batch) -> np.ndarray:
+    """(B, 4) `scene_counts` of each scene of a host batch."""
+    B = np.asarray(batch.agent_mask).shape[0]
+    return np.stack([np.asarray(batch.agent_vector_mask).reshape(B, -1).sum(1),
+                     np.asarray(batch.lane_vector_mask).reshape(B, -1).sum(1),
+                     np.asarray(batch.agent_mask).sum(1), np.asarray(batch.lane_mask).sum(1)], 1).astype(np.float64)
+
+
+def balance_order(counts: np.ndarray, slot_group: np.ndarray) -> np.ndarray:
+    """A placement of B scenes into the B slots of a batch whose slots are split into
+    groups (`slot_group`, (B,) ids; every group the same size) that evens out the groups'
+    totals of each count (`counts`, (B, k)), so that the largest group, which sets the
+    step's pack budgets and the devices' wait for each other, is as small as it can be made
+    greedily: scenes from the largest, each into the open group whose largest
+    relative total grows least. -> (B,) perm: slot i gets scene perm[i]. Deterministic."""
+    counts = np.asarray(counts, np.float64)
+    slot_group = np.asarray(slot_group)
+    B = len(slot_group)
+    if counts.shape[0] != B:
+        raise ValueError(f"{counts.shape[0]} scenes for {B} slots")
+    ids, size = np.unique(slot_group, return_counts=True)
+    if len(set(size.tolist())) != 1:
+        raise ValueError("balance_order needs groups of equal size")
+    rel = counts / np.maximum(counts.mean(axis=0), 1e-9)
+    load = np.zeros((len(ids), rel.shape[1]))
+    members: list[list[int]] = [[] for _ in ids]
+    for i in np.argsort(-rel.sum(axis=1), kind="stable"):
+        open_ = np.flatnonzero([len(m) < size[0] for m in members])
+        grown = load[open_] + rel[i]
+        g = open_[np.lexsort((grown.sum(axis=1), grown.max(axis=1)))[0]]
+        load[g] += rel[i]
+        members[g].append(int(i))
+    perm = np.empty(B, np.int64)
+    for gi, g in enumerate(ids):
+        perm[slot_group == g] = sorted(members[gi])
+    return perm
+
+
+def balance_batch(batch: Batch, slot_group: np.ndarray) -> Batch:
+    """The host batch's scenes placed by `balance_order` (a copy; for a batch built
+    elsewhere: `PrefetchIterator(balance=...)` orders scenes before padding them, for free)."""
+    perm = balance_order(batch_counts(batch), slot_group)
+    return Batch(**{f.name: np.take(np.asarray(getattr(batch, f.name)), perm, axis=0)
+                    for f in dataclasses.fields(batch)})
+
+
 class Bucketer:
     """Groups scenes by their own bucket shape and hands out full groups, so every batch
     is as small as its scenes allow and the number of shapes stays within `spec`.
@@ -243,7 +296,9 @@ class PrefetchIterator:
     rng)` gets a generator seeded by (seed, epoch, position in the epoch), so a batch
     depends only on its position. `state()` names the next batch to come; after
     `restore(state)` the next batch equals the one that would have come next.
-    `epochs=None` runs forever. Use as a context manager or call `close()`.
+    `epochs=None` runs forever. `balance` ((batch_size,) slot groups, e.g.
+    `PackedStep.slot_groups`): each full batch's scenes are placed by `balance_order`.
+    Use as a context manager or call `close()`.
     """
 
     def __init__(
@@ -259,6 +314,7 @@ class PrefetchIterator:
         prefetch: int = 2,
         epochs: Optional[int] = None,
         with_scenes: bool = False,
+        balance: Optional[np.ndarray] = None,
     ):
         self.dataset = dataset
         self.batch_size = int(batch_size)
@@ -270,6 +326,9 @@ class PrefetchIterator:
         self.prefetch = max(1, int(prefetch))
         self.epochs = epochs
         self.with_scenes = with_scenes
+        self.balance = None if balance is None else np.asarray(balance)
+        if self.balance is not None and len(self.balance) != self.batch_size:
+            raise ValueError(f"balance has {len(self.balance)} slots for batch_size={self.batch_size}")
         n = len(dataset)
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -302,6 +361,9 @@ class PrefetchIterator:
             if self.augment is not None:
                 vs = self.augment(vs, np.random.default_rng([self.seed, int(epoch), pos]))
             scenes.append(vs)
+        if self.balance is not None and len(scenes) == self.batch_size:
+            perm = balance_order(np.stack([scene_counts(vs) for vs in scenes]), self.balance)
+            scenes = [scenes[i] for i in perm]
         batch = collate(scenes, self.spec, self.batch_size)
         return (batch, scenes) if self.with_scenes else batch
 

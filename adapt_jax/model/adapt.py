@@ -22,7 +22,7 @@ import numpy as np
 from adapt_jax.batch import Batch
 from adapt_jax.model.decoder import TrajectoryDecoder
 from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
-from adapt_jax.model.subgraph import Pack, PolylineSubgraph, pack_budget
+from adapt_jax.model.subgraph import Pack, PolylineSubgraph, pack_budget, slot_groups
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +124,13 @@ class PackedStep:
             need = need.merge(old if self.rows else PackBudget(old.agents, old.lanes))
         self._floor[key] = need
         return need
+
+    def slot_groups(self, batch_size: int) -> Optional[np.ndarray]:
+        """(B,) the pack group of each slot of a batch (`subgraph.slot_groups`), for
+        `data.batching.balance_order`; None when packing is off or there is one group."""
+        if not self.enabled or self.groups * self.microbatches == 1:
+            return None
+        return slot_groups(batch_size, self.groups, self.microbatches)
 
     def floor(self) -> list:
         """The high-water marks as JSON-able [[shape...], [[G, n], [G, n], ...]] pairs (the

@@ -39,10 +39,10 @@ def masked_max(x: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def round_up_budget(n: int, minimum: int = 64) -> int:
-    """n rounded up to one of 4 sizes per octave (m · 2^k, m = 4..7): at most 25 % waste,
+    """n rounded up to one of 8 sizes per octave (m · 2^k, m = 8..15): at most 12.5 % waste,
     and few distinct sizes (each one a compilation) across a dataset's batches."""
     n = max(int(n), minimum)
-    k = max(int(math.floor(math.log2(n))) - 2, 0)
+    k = max(int(math.floor(math.log2(n))) - 3, 0)
     return int(math.ceil(n / 2**k) * 2**k)
 
 
@@ -55,6 +55,17 @@ def check_budget(flat: jax.Array, n: int, what: str) -> None:
         return
     if short:
         raise ValueError(f"pack budget n={n} is below the real {what} count of a group")
+
+
+def slot_groups(batch_size: int, groups: int = 1, microbatches: int = 1) -> np.ndarray:
+    """(B,) the pack group of each batch slot, as `pack_budget` counts them: slot i is in
+    microbatch j = i mod M (train.split_microbatches) and on device d = i // (B/G) (the
+    batch is sharded on its leading axis), group j·G + d."""
+    B, G, M = int(batch_size), int(groups), int(microbatches)
+    if B % (G * M):
+        raise ValueError(f"batch of {B} scenes is not divisible into {M} microbatches of {G} groups")
+    i = np.arange(B)
+    return (i % M) * G + i // (B // G)
 
 
 def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1) -> Pack:
