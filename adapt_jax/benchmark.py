@@ -1299,7 +1299,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     report: dict[str, Any] = dict(
         meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
                   versions=_versions(), commit=_commit(), platform=platform.platform(), cpu_count=os.cpu_count(),
-                  jax_devices=jax_devices, xla_flags=used_xla_flags,
+                  jax_devices=jax_devices, xla_flags=used_xla_flags, glibc_tunables=os.environ.get("GLIBC_TUNABLES"),
                   torch_threads=args.torch_threads if use_torch else None,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),

@@ -336,6 +336,10 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    if argv is None:  # the program itself (not a call from Python): malloc set up for XLA
+        from adapt_jax.runtime import reexec_with_malloc_tuning
+
+        reexec_with_malloc_tuning()
     raw = list(sys.argv[1:] if argv is None else argv)
     if raw[:1] == ["benchmark"]:  # its own parser (scripts/benchmark.py takes the same options)
         code = _benchmark(raw[1:])

@@ -13,6 +13,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
 from adapt_jax.benchmark import main  # noqa: E402
+from adapt_jax.runtime import reexec_with_malloc_tuning  # noqa: E402
 
 if __name__ == "__main__":
+    reexec_with_malloc_tuning()
     raise SystemExit(main())

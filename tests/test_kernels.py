@@ -42,6 +42,23 @@ def test_layer_norm_kernel_matches_the_model_layer_norm(shape):
     _close(jax.jit(kernels.layer_norm)(x, scale, bias), y0)
 
 
+@pytest.mark.parametrize("shape", [(8, 200, 128), (5, 7, 133), (1, 12)])
+def test_layer_norm_relu_kernel_matches_relu_of_the_model_layer_norm(shape):
+    rng = np.random.default_rng(1)
+    x, dy = (jnp.asarray(3.0 * rng.standard_normal(shape) + 1.0, jnp.float32) for _ in range(2))
+    scale, bias = (jnp.asarray(rng.standard_normal(shape[-1]), jnp.float32) for _ in range(2))
+
+    def want(x, scale, bias):
+        return jax.nn.relu(layer_norm_fn(x, scale, bias))
+
+    y, vjp = jax.vjp(kernels.layer_norm_relu, x, scale, bias)
+    y0, vjp0 = jax.vjp(want, x, scale, bias)
+    assert 0.2 < float(jnp.mean(y0 > 0)) < 0.8  # both sides of the ReLU are tested
+    _close((y, *vjp(dy)), (y0, *vjp0(dy)))
+    np.testing.assert_array_equal(np.asarray(y) > 0, np.asarray(y0) > 0)
+    _close(jax.jit(kernels.layer_norm_relu)(x, scale, bias), y0)
+
+
 @pytest.mark.parametrize("x_shape, out", [((1280, 128), 128), ((7, 5), 3), ((3, 40, 133), 1596), ((2, 9, 64), 17)])
 def test_matmul_kernel_weight_gradient_matches_xla(x_shape, out):
     # column counts off the kernel's 64-wide blocks and row counts off its 4-row blocks

@@ -2,7 +2,7 @@
 XLA through `jax.ffi` (`model.cpu_kernels=true`):
 
 - `layer_norm`: LayerNorm forward and backward, one pass over the rows each way, the
-  formulas of `adapt_jax.model.mlp.layer_norm_fn`;
+  formulas of `adapt_jax.model.mlp.layer_norm_fn`; `layer_norm_relu` with the MLP's ReLU;
 - `attention_core`: scores, additive key mask, softmax, the hashed dropout of
   `adapt_jax.model.dropout` and probabilities times values, forward and backward, per head
   in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities, and
@@ -44,7 +44,7 @@ FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "
 # kernel libmvec's vector expf (it clamps the argument itself); the link step goes without
 # it, so that crtfastmath, whose load would flush subnormals to zero in the whole process,
 # is not linked in. LayerNorm keeps IEEE rounding.
-SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward")),
+SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnReluBackward")),
            "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
                                             "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",))}
@@ -125,9 +125,13 @@ def _ffi_call(target: str, result, *args, **attrs):
 # --------------------------------------------------------------------------- LayerNorm
 
 
-def _ln_forward(x, scale, bias):
+def _ln_call(x, scale, bias, relu: bool):
     out = (jax.ShapeDtypeStruct(x.shape, x.dtype), jax.ShapeDtypeStruct(x.shape[:-1], x.dtype))
-    y, rstd = _ffi_call("AdaptLnForward", out, x, scale, bias, eps=np.float32(LN_EPS))
+    return _ffi_call("AdaptLnForward", out, x, scale, bias, eps=np.float32(LN_EPS), relu=relu)
+
+
+def _ln_forward(x, scale, bias):
+    y, rstd = _ln_call(x, scale, bias, False)
     return y, (x, rstd, scale)
 
 
@@ -144,6 +148,27 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
 
 
 layer_norm.defvjp(_ln_forward, _ln_backward)
+
+
+def _ln_relu_forward(x, scale, bias):
+    y, rstd = _ln_call(x, scale, bias, True)
+    return y, (x, rstd, scale, y)  # y: the next layer's input, kept by XLA anyway
+
+
+def _ln_relu_backward(res, dy):
+    x, rstd, scale, y = res
+    d = jax.ShapeDtypeStruct(scale.shape, x.dtype)
+    return tuple(_ffi_call("AdaptLnReluBackward", (jax.ShapeDtypeStruct(x.shape, x.dtype), d, d),
+                           x, rstd, scale, y, dy))
+
+
+@jax.custom_vjp
+def layer_norm_relu(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """`jax.nn.relu(layer_norm(x, scale, bias))` in one C++ pass each way (the MLP's)."""
+    return _ln_relu_forward(x, scale, bias)[0]
+
+
+layer_norm_relu.defvjp(_ln_relu_forward, _ln_relu_backward)
 
 
 # --------------------------------------------------------------------------- attention

@@ -1,6 +1,7 @@
 // A fused LayerNorm forward and backward over rows of D floats (model.cpu_kernels, loaded by
 // adapt_jax/kernels/__init__.py): one pass over the rows each way, the formulas of
-// adapt_jax/model/mlp.py (row sums in SIMD lanes, so the rounding differs from XLA's).
+// adapt_jax/model/mlp.py (row sums in SIMD lanes, so the rounding differs from XLA's), with
+// or without the ReLU that follows it in the MLP.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -9,8 +10,9 @@
 
 namespace ffi = xla::ffi;
 
+// relu: max(LN(x), 0), the MLP's LayerNorm and ReLU in one pass.
 static ffi::Error LnForward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> scale, ffi::Buffer<ffi::F32> bias,
-                            float eps, ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> rstd_out) {
+                            float eps, bool relu, ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> rstd_out) {
   const auto dims = x.dimensions();
   const int64_t D = dims.back();
   const int64_t R = x.element_count() / D;
@@ -32,14 +34,18 @@ static ffi::Error LnForward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> scale
     const float rstd = 1.f / std::sqrt(sq / D + eps);
     rs[r] = rstd;
     for (int64_t i = 0; i < D; ++i) out[i] = (row[i] - mean) * (rstd * g[i]) + b[i];
+    if (relu)
+      for (int64_t i = 0; i < D; ++i) out[i] = std::max(out[i], 0.f);  // NaN stays NaN, as in XLA
   }
   return ffi::Error::Success();
 }
 
 // dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * scale; xhat from x and rstd.
-static ffi::Error LnBackward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> rstd_in, ffi::Buffer<ffi::F32> scale,
-                             ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx,
-                             ffi::ResultBuffer<ffi::F32> dscale, ffi::ResultBuffer<ffi::F32> dbias) {
+// With the forward's ReLU output y: dy where y > 0, else 0 (jax.nn.relu's gradient).
+static ffi::Error ln_backward(const ffi::Buffer<ffi::F32>& x, const ffi::Buffer<ffi::F32>& rstd_in,
+                              const ffi::Buffer<ffi::F32>& scale, const float* relu_out, const ffi::Buffer<ffi::F32>& dy,
+                              ffi::ResultBuffer<ffi::F32>& dx, ffi::ResultBuffer<ffi::F32>& dscale,
+                              ffi::ResultBuffer<ffi::F32>& dbias) {
   const auto dims = x.dimensions();
   const int64_t D = dims.back();
   const int64_t R = x.element_count() / D;
@@ -51,11 +57,16 @@ static ffi::Error LnBackward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> rstd
   float* ds = dscale->typed_data();
   float* db = dbias->typed_data();
   for (int64_t i = 0; i < D; ++i) { ds[i] = 0.f; db[i] = 0.f; }
-  float xhat[1024];
+  float xhat[1024], masked[1024];
   if (D > 1024) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "D > 1024");
   for (int64_t r = 0; r < R; ++r) {
     const float* row = xs + r * D;
     const float* d = dys + r * D;
+    if (relu_out) {
+      const float* y = relu_out + r * D;
+      for (int64_t i = 0; i < D; ++i) masked[i] = y[i] > 0.f ? d[i] : 0.f;
+      d = masked;
+    }
     float sum = 0.f;
 #pragma omp simd reduction(+ : sum)
     for (int64_t i = 0; i < D; ++i) sum += row[i];
@@ -79,17 +90,41 @@ static ffi::Error LnBackward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> rstd
   return ffi::Error::Success();
 }
 
+static ffi::Error LnBackward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> rstd_in, ffi::Buffer<ffi::F32> scale,
+                             ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx,
+                             ffi::ResultBuffer<ffi::F32> dscale, ffi::ResultBuffer<ffi::F32> dbias) {
+  return ln_backward(x, rstd_in, scale, nullptr, dy, dx, dscale, dbias);
+}
+
+static ffi::Error LnReluBackward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> rstd_in, ffi::Buffer<ffi::F32> scale,
+                                 ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dx,
+                                 ffi::ResultBuffer<ffi::F32> dscale, ffi::ResultBuffer<ffi::F32> dbias) {
+  return ln_backward(x, rstd_in, scale, y.typed_data(), dy, dx, dscale, dbias);
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptLnForward, LnForward,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("eps")
+                                  .Attr<bool>("relu")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptLnBackward, LnBackward,
                               ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptLnReluBackward, LnReluBackward,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()

@@ -44,5 +44,5 @@ class AdaptiveHead(nn.Module):
         self.sow("intermediates", "W1", W1)
         self.sow("intermediates", "W2", W2)
         h = jnp.einsum("...oi,...i->...o", W1, f) + b1
-        h = nn.relu(layer_norm("norm1", self.kernels)(h))
+        h = layer_norm("norm1", self.kernels, relu=True)(h)
         return jnp.einsum("...oi,...i->...o", W2, h) + b2

@@ -78,6 +78,7 @@ class LayerNorm(nn.Module):
     of `adapt_jax.kernels` instead (model.cpu_kernels)."""
 
     kernel: bool = False
+    relu: bool = False  # relu(LayerNorm(x)), one C++ pass with `kernel`
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -87,12 +88,13 @@ class LayerNorm(nn.Module):
         if self.kernel:
             from adapt_jax import kernels
 
-            return kernels.layer_norm(x, scale, bias)
-        return layer_norm_fn(x, scale, bias)
+            return (kernels.layer_norm_relu if self.relu else kernels.layer_norm)(x, scale, bias)
+        y = layer_norm_fn(x, scale, bias)
+        return nn.relu(y) if self.relu else y
 
 
-def layer_norm(name: Optional[str] = None, kernel: bool = False) -> LayerNorm:
-    return LayerNorm(kernel, name=name)
+def layer_norm(name: Optional[str] = None, kernel: bool = False, relu: bool = False) -> LayerNorm:
+    return LayerNorm(kernel, relu, name=name)
 
 
 def _parts(x: Parts) -> tuple[Part, ...]:
@@ -141,5 +143,5 @@ class MLP(nn.Module):
         parts = _parts(x)
         hidden = self.hidden_dim or sum(_width(p) for p in parts)
         h = Linear(hidden, kernel_grad=self.kernels, name="layer1")(parts)
-        h = nn.relu(layer_norm("norm", self.kernels)(h))
+        h = layer_norm("norm", self.kernels, relu=True)(h)
         return Linear(self.out_dim, kernel_grad=self.kernels, name="layer2")((h, *parts) if self.residual else h)

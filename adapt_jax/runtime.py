@@ -1,0 +1,44 @@
+"""Process set-up for the command-line entry points (`adapt-jax`, scripts/*.py).
+
+XLA-CPU maps a fresh block for each large temporary buffer of every step and frees it
+afterwards, so a step spends much of its time in page faults: 20 % of a one-core training
+step's samples were in the kernel's fault and page-zeroing paths (`perf`, see
+benchmark/NOTES.md). glibc's malloc tunables (read once, at process start) cut that: huge
+pages for its mappings (the machine's transparent huge pages are `madvise`) and freed
+blocks of up to 32 MB kept for reuse. `reexec_with_malloc_tuning` restarts the program
+with them set; `ADAPT_MALLOC_TUNING=0` turns it off. Library use (`import adapt_jax`) is
+never changed; set `GLIBC_TUNABLES` to `MALLOC_TUNABLES` yourself to get the same.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import sys
+
+MALLOC_TUNABLES = ("glibc.malloc.hugetlb=1:glibc.malloc.mmap_threshold=33554432:"
+                   "glibc.malloc.trim_threshold=4294967295")
+
+
+def malloc_tuned() -> bool:
+    """Whether this process started with `MALLOC_TUNABLES` (or its own hugetlb choice)."""
+    return "glibc.malloc.hugetlb" in os.environ.get("GLIBC_TUNABLES", "")
+
+
+def reexec_with_malloc_tuning() -> None:
+    """Replace this process by the same command line with `MALLOC_TUNABLES` in
+    GLIBC_TUNABLES, unless they are set already, turned off (ADAPT_MALLOC_TUNING=0) or the
+    C library is not glibc. Call first thing in a program's entry point, never from
+    library code (the process image is replaced). Returns only when nothing was done."""
+    if os.environ.get("ADAPT_MALLOC_TUNING", "1") == "0" or malloc_tuned():
+        return
+    if sys.platform != "linux" or platform.libc_ver()[0] != "glibc" or not getattr(sys, "orig_argv", None):
+        return
+    env = dict(os.environ)
+    env["GLIBC_TUNABLES"] = ":".join(t for t in (env.get("GLIBC_TUNABLES"), MALLOC_TUNABLES) if t)
+    env["ADAPT_MALLOC_TUNING"] = "0"  # once: a glibc that ignores the tunables does not loop
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, list(sys.orig_argv), env)
+    except OSError:
+        return
