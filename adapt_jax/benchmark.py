@@ -221,16 +221,23 @@ def measure(call: Callable[[], Any], repeats: int, warmup: int) -> dict[str, Any
     return _stats(times)
 
 
-def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int) -> dict[str, dict[str, Any]]:
+def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int, warm: int = 0
+                        ) -> dict[str, dict[str, Any]]:
     """Like `measure` for several calls (already warm), timed in rounds (a, b, c, then b, c,
     a, ...: the order rotates, so that no call always runs right after the same other one)
     so that a change of the machine's load during the run hits all of them alike; round i of
-    every call is `times_s[i]`, which pairs them for per-round ratios."""
+    every call is `times_s[i]`, which pairs them for per-round ratios. `warm`: untimed calls
+    of each right before its timed one. This machine runs the first work after a pause, or
+    after a stretch with one core idle (another system's single-threaded phases), up to 50 %
+    slower for a few hundred ms (a numpy matmul loop too; benchmark/NOTES.md): with `warm`
+    each system is timed in its steady state, as in a training loop."""
     times: dict[str, list[float]] = {n: [] for n in calls}
     names = list(calls)
     for r in range(max(1, repeats)):
         for name in names[r % len(names):] + names[:r % len(names)]:
             call = calls[name]
+            for _ in range(warm):
+                call()
             t0 = time.perf_counter()
             call()
             times[name].append(time.perf_counter() - t0)
@@ -698,6 +705,7 @@ class Plan:
     train_repeats: int = 3
     small_train_repeats: int = 7  # for batches of 16 or fewer: cheap, and noisier than batch 64
     train_warmup: int = 1
+    round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
     predict_repeats: int = 3
     latency_repeats: int = 15
     scaling_repeats: int = 7
@@ -719,7 +727,7 @@ class Plan:
                     scaling_agents=(8,), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
                     distinct_batches=1, train_repeats=2, small_train_repeats=2, train_warmup=1, predict_repeats=2,
                     latency_repeats=3, scaling_repeats=2, interaction_cases=6, interaction_batch=1,
-                    profile_batch=1, common_pad=True,
+                    profile_batch=1, common_pad=True, round_warmup=0,
                     compiler_options={"xla_backend_optimization_level": 0}, jax_microbatch=2)
         else:
             p = cls()
@@ -799,7 +807,7 @@ class Runner:
         calls, infos = self._warm(label, make, self.plan.train_warmup)
         _log(f"{label}: timed steps, interleaved")
         repeats = self.plan.small_train_repeats if entry["batch_size"] <= 16 else self.plan.train_repeats
-        times = measure_interleaved(calls, repeats)
+        times = measure_interleaved(calls, repeats, self.plan.round_warmup)
         flops = infos["jax"]["flops"] if "jax" in infos else float("nan")
         for name in self.systems:
             r = dict(times[name], **infos[name])
@@ -816,7 +824,7 @@ class Runner:
         entry: dict[str, Any] = dict(batch_size=len(scenes), padded_shape=batch.shape)
         calls, infos = self._warm(f"predict {label}",
                                   lambda n, s: self._scenes_to_predictions(n, s, scenes, batch), warmup)
-        times = measure_interleaved(calls, repeats)
+        times = measure_interleaved(calls, repeats, self.plan.round_warmup)
         for name in self.systems:
             entry[name] = dict(times[name], **infos[name], scenes_per_s=len(scenes) / times[name]["median_s"])
         entry["ratios"] = _ratios(entry)
@@ -844,7 +852,7 @@ class Runner:
         for n, scene, batch in zip(p.scaling_agents, scenes, batches):
             calls, _ = self._warm(f"scaling {n} agents",
                                   lambda name, s: self._scenes_to_predictions(name, s, [scene], batch), 2)
-            one = measure_interleaved(calls, p.scaling_repeats)
+            one = measure_interleaved(calls, p.scaling_repeats, p.round_warmup)
             for name, call in calls.items():
                 t0 = time.perf_counter()
                 for _ in range(n):  # agent i as the focal agent: the same scene, the same cost

@@ -169,6 +169,10 @@ def test_interleaved_rounds_rotate_and_ratios_pair_the_rounds():
     res = bm.measure_interleaved(calls, 3)
     assert order == ["jax", "torch", "official", "torch", "official", "jax", "official", "jax", "torch"]
     assert all(len(r["times_s"]) == 3 for r in res.values())
+    order.clear()
+    bm.measure_interleaved(calls, 2, warm=1)  # each timed call right after an untimed one of its own
+    assert order == ["jax", "jax", "torch", "torch", "official", "official", "torch", "torch", "official",
+                     "official", "jax", "jax"]
     entry = {"jax": dict(median_s=1.0, times_s=[1.0, 2.0, 1.0]),
              "official": dict(median_s=4.0, times_s=[3.0, 4.0, 5.0])}
     r = bm._ratios(entry)
