@@ -11,6 +11,10 @@ import chex
 import numpy as np
 
 VECTOR_WIDTH = 128
+# The columns the official vector layout (data/vectorize.py) fills; the others are 0.
+# model.input_columns="official" reads only these.
+OFFICIAL_AGENT_COLUMNS = (0, 10)  # [start, stop)
+OFFICIAL_LANE_COLUMNS = (VECTOR_WIDTH - 18, VECTOR_WIDTH)
 META_WIDTH = 5
 NUM_FUTURE = 30
 

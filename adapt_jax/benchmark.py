@@ -374,7 +374,9 @@ class JaxSystem:
         from adapt_jax.train import make_mesh
 
         self.jax = jax
-        self.config = dataclasses.replace(official_config(multi_agent), cpu_kernels=cpu_kernels)
+        # the workload is in the official vector layout (argoverse_like_scene, INTERACTION cases)
+        self.config = dataclasses.replace(official_config(multi_agent), cpu_kernels=cpu_kernels,
+                                          input_columns="official")
         self.model = ADAPT(self.config)
         self.params = variables["params"]
         self.multi_agent = multi_agent

@@ -18,7 +18,7 @@ DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2]
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(head="static", num_future=30),
+        model=ModelConfig(head="static", num_future=30, input_columns="official"),
         data=DataConfig(
             format="argoverse1",
             path=str(DATA / "argoverse1" / "forecasting"),

@@ -15,7 +15,7 @@ DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2]
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(head="adaptive", num_future=60),
+        model=ModelConfig(head="adaptive", num_future=60, input_columns="official"),
         data=DataConfig(
             format="av2",
             path=str(DATA / "av2" / "train"),

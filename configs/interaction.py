@@ -17,7 +17,7 @@ DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2]
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(head="adaptive", num_future=30),
+        model=ModelConfig(head="adaptive", num_future=30, input_columns="official"),
         data=DataConfig(
             format="interaction",
             path=str(DATA / "interaction" / "recorded_trackfiles"),

@@ -23,7 +23,7 @@ from adapt_jax.model.adapt import ModelConfig
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0),
+        model=ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0, input_columns="official"),
         data=DataConfig(
             format="synthetic",
             frame="scene",

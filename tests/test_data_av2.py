@@ -405,3 +405,18 @@ def test_missing_pyarrow_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
     with pytest.raises(ImportError, match=r"adapt-jax\[data\]"):
         list(av2.load(folder))
+
+
+@pytest.mark.realdata
+@needs_real
+def test_real_vectors_fill_only_the_official_columns(real_scenes):
+    """model.input_columns="official" (the configs' choice) relies on this."""
+    from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+    from adapt_jax.data.augment import augment
+    from adapt_jax.data.vectorize import vectorize
+
+    for i, scene in enumerate(real_scenes.values()):
+        for frame in ("agent", "scene"):
+            vs = augment(vectorize(scene, frame), np.random.default_rng(i))
+            for v, (lo, hi) in ((vs.agent_vectors, OFFICIAL_AGENT_COLUMNS), (vs.lane_vectors, OFFICIAL_LANE_COLUMNS)):
+                assert np.any(v[..., lo:hi]) and not np.any(v[..., :lo]) and not np.any(v[..., hi:])

@@ -187,3 +187,41 @@ def test_row_budgets_merge_round_trip_and_read_old_floors():
     other.set_floor(old)
     assert other(small) == PackBudget.of(big)._replace(agent_rows=PackBudget.of(small, rows=True).agent_rows,
                                                        lane_rows=PackBudget.of(small, rows=True).lane_rows)
+
+
+def test_official_input_columns_read_only_the_filled_columns_and_compute_the_same_function():
+    from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+    from adapt_jax.benchmark import argoverse_like_scenes, make_batch
+
+    batch = make_batch(argoverse_like_scenes(np.random.default_rng(4), 4, (3, 6), (5, 12)))
+    for vectors, (lo, hi) in ((batch.agent_vectors, OFFICIAL_AGENT_COLUMNS), (batch.lane_vectors, OFFICIAL_LANE_COLUMNS)):
+        v = np.asarray(vectors)
+        assert not np.any(v[..., :lo]) and not np.any(v[..., hi:])  # the layout leaves them 0
+    small = dict(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0)
+    full, sliced = (ADAPT(ModelConfig(**small, input_columns=c)) for c in ("all", "official"))
+    variables = full.init(jax.random.PRNGKey(0), batch)
+    assert jax.tree.structure(sliced.init(jax.random.PRNGKey(0), batch)) == jax.tree.structure(variables)
+
+    def loss(model, pack):
+        def f(params):
+            out = model.apply({**variables, "params": params}, batch, pack=pack)
+            return adapt_loss(out, batch, True)[0], out
+        return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
+
+    for pack in (None, PackBudget.of(batch, 2)):
+        (l0, out0), g0 = loss(full, pack)
+        (l1, out1), g1 = loss(sliced, pack)
+        np.testing.assert_allclose(l1, l0, rtol=1e-5)
+        np.testing.assert_allclose(out1.trajectories, out0.trajectories, rtol=0,
+                                   atol=1e-5 * float(jnp.max(jnp.abs(out0.trajectories))))
+        for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g0)[0], jax.tree.leaves(g1)):
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-4 * float(jnp.max(jnp.abs(a))) + 1e-12,
+                                       err_msg=jax.tree_util.keystr(path))
+    # the contract: a value in a column the layout leaves 0 is ignored by "official" only
+    odd = batch.replace(lane_vectors=np.asarray(batch.lane_vectors).copy())
+    odd.lane_vectors[..., 50] = 1.0
+    a, b = (m.apply(variables, odd).trajectories for m in (full, sliced))
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-3
+    np.testing.assert_allclose(b, sliced.apply(variables, batch).trajectories, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="input_columns"):
+        ModelConfig(input_columns="some").validate()

@@ -95,7 +95,8 @@ def predict_official(args) -> int:
 
     variables, cfg = restore_for_inference(args.checkpoint, which=getattr(args, "which", "best"))
     multi = cfg.model.head == "adaptive"
-    if dataclasses.replace(cfg.model, dropout=official_config(multi).dropout) != official_config(multi):
+    same = dict(dropout=official_config(multi).dropout, input_columns="all")  # neither changes the weights
+    if dataclasses.replace(cfg.model, **same) != official_config(multi):
         raise ValueError(f"{args.checkpoint}: not an official-architecture model ({cfg.model})")
     raws = official.load_ex_list(args.official_ex_list)
     if getattr(args, "max_scenes", None):

@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from adapt_jax.batch import Batch
+from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS, Batch
 from adapt_jax.model.decoder import TrajectoryDecoder
 from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
 from adapt_jax.model.subgraph import Pack, PolylineSubgraph, pack_budget, slot_groups
@@ -43,10 +43,14 @@ class ModelConfig:
     # LayerNorms, attention cores and dense layers' weight gradients in C++ (adapt_jax.kernels):
     # the same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++
     cpu_kernels: bool = False
+    # "official": the subgraphs' first layer reads only the columns the official vector layout
+    # fills (batch.OFFICIAL_*_COLUMNS; agents 10 of 128, lanes 18), the same function when
+    # the others are 0, as every loader here writes them. "all": every column (any vectors).
+    input_columns: str = "all"
 
     def validate(self) -> "ModelConfig":
         choices = dict(head=("adaptive", "static"), interaction_order=("iterative", "sequential"),
-                       subgraphs=("dual", "shared"), init=("flax", "torch"))
+                       subgraphs=("dual", "shared"), init=("flax", "torch"), input_columns=("all", "official"))
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ValueError(f"model.{key} must be one of {allowed}, got {getattr(self, key)!r}")
@@ -172,10 +176,11 @@ class ADAPT(nn.Module):
     def __call__(self, batch: Batch, deterministic: bool = True,
                  pack: Optional[PackBudget] = None) -> ModelOutput:
         agent_encoder = self.agent_subgraph if self.config.subgraphs == "dual" else self.lane_subgraph
-        agents = agent_encoder(batch.agent_vectors, batch.agent_vector_mask,
-                               pack and pack.agents)  # (..., A, D)
-        lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask,
-                                   pack and pack.lanes)  # (..., L, D)
+        official = self.config.input_columns == "official"
+        agents = agent_encoder(batch.agent_vectors, batch.agent_vector_mask, pack and pack.agents,
+                               OFFICIAL_AGENT_COLUMNS if official else None)  # (..., A, D)
+        lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,
+                                   OFFICIAL_LANE_COLUMNS if official else None)  # (..., L, D)
         if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
             agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)

@@ -9,7 +9,8 @@ against each other (e.g. a per-polyline feature of shape (..., 1, D) beside per-
 features (..., V, D)). Each part meets its own rows of the kernel, so a broadcast part is
 multiplied once instead of once per copy; the result equals the concatenated product.
 A part may also be `Gathered(table, index)`: the rows `table[..., index, :]`, multiplied
-before the gather (once per table row).
+before the gather (once per table row), or `Slab(x, offset, width)`: the only nonzero
+columns of a wider part, multiplied by their kernel rows only.
 """
 from __future__ import annotations
 
@@ -39,7 +40,20 @@ class Gathered:
         return jnp.take_along_axis(matmul(self.table, kernel), self.index[..., None], axis=-2)
 
 
-Part = Union[jax.Array, Gathered]
+@dataclasses.dataclass(frozen=True)
+class Slab:
+    """The columns [offset, offset + D) of a `width`-wide part whose other columns are 0:
+    x (..., D); it meets only its own rows of the kernel."""
+
+    x: jax.Array
+    offset: int
+    width: int
+
+    def times(self, kernel: jax.Array, matmul=jnp.matmul) -> jax.Array:
+        return matmul(self.x, kernel[self.offset:self.offset + self.x.shape[-1]])
+
+
+Part = Union[jax.Array, Gathered, Slab]
 Parts = Union[Part, Sequence[Part]]
 
 
@@ -98,11 +112,11 @@ def layer_norm(name: Optional[str] = None, kernel: bool = False, relu: bool = Fa
 
 
 def _parts(x: Parts) -> tuple[Part, ...]:
-    return (x,) if isinstance(x, (jax.Array, Gathered)) or hasattr(x, "shape") else tuple(x)
+    return (x,) if isinstance(x, (jax.Array, Gathered, Slab)) or hasattr(x, "shape") else tuple(x)
 
 
 def _width(p: Part) -> int:
-    return p.width if isinstance(p, Gathered) else p.shape[-1]
+    return p.width if isinstance(p, (Gathered, Slab)) else p.shape[-1]
 
 
 class Linear(nn.Module):
@@ -126,7 +140,7 @@ class Linear(nn.Module):
         start = 0
         for p in parts:
             k = kernel[start:start + _width(p)]
-            y = p.times(k, matmul) if isinstance(p, Gathered) else matmul(p, k)
+            y = p.times(k, matmul) if isinstance(p, (Gathered, Slab)) else matmul(p, k)
             out = y if out is None else out + y
             start += _width(p)
         return out

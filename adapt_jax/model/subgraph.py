@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from adapt_jax.model.mlp import MLP, Gathered
+from adapt_jax.model.mlp import MLP, Gathered, Slab
 
 Pack = tuple[int, int]  # (groups G, vector slots n per group)
 
@@ -84,6 +84,12 @@ def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1)
     return groups, min(round_up_budget(n), per_group.shape[1])
 
 
+def _slab(vectors: jax.Array, columns: Optional[tuple[int, int]]):
+    if columns is None:
+        return vectors
+    return Slab(vectors[..., columns[0]:columns[1]], columns[0], vectors.shape[-1])
+
+
 class PolylineSubgraph(nn.Module):
     hidden: int = 128
     depth: int = 3
@@ -92,11 +98,14 @@ class PolylineSubgraph(nn.Module):
     def setup(self):
         self.layers = [MLP(self.hidden // 2, kernels=self.kernels) for _ in range(self.depth)]
 
-    def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None) -> jax.Array:
-        """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden)."""
+    def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None,
+                 columns: Optional[tuple[int, int]] = None) -> jax.Array:
+        """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden).
+        `columns` [start, stop): the only columns of F that may be nonzero; the first layer
+        reads just those (model.input_columns)."""
         if pack is not None:
-            return self._packed(vectors, mask, *pack)
-        parts = (vectors,)
+            return self._packed(vectors, mask, *pack, columns)
+        parts = (_slab(vectors, columns),)
         for layer in self.layers:
             h = layer(parts)  # (..., P, V, hidden/2)
             pooled = jnp.maximum(masked_max(h, mask), 0.0)  # (..., P, hidden/2)
@@ -104,7 +113,8 @@ class PolylineSubgraph(nn.Module):
         out = jnp.concatenate([masked_max(h, mask), pooled], axis=-1)
         return jnp.where(jnp.any(mask, axis=-1, keepdims=True), out, 0.0)
 
-    def _packed(self, vectors: jax.Array, mask: jax.Array, G: int, n: int) -> jax.Array:
+    def _packed(self, vectors: jax.Array, mask: jax.Array, G: int, n: int,
+                columns: Optional[tuple[int, int]] = None) -> jax.Array:
         *lead, P, V, F = vectors.shape
         B = int(np.prod(lead, dtype=np.int64))
         if B % G:
@@ -113,14 +123,15 @@ class PolylineSubgraph(nn.Module):
         flat = mask.reshape(G, S * V)
         check_budget(flat, n, "vector")
         idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
-        x = jnp.take_along_axis(vectors.reshape(G, S * V, F), idx[..., None], axis=1, mode="clip")
+        lo, hi = columns or (0, F)
+        x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
         seg = idx // V  # (G, n) polyline id within the group, S for unused slots
 
         def seg_max(h):  # (G, n, D) -> (G, S + 1, D)
             return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1,
                                                              indices_are_sorted=True))(h, seg)
 
-        parts = (x,)
+        parts = (Slab(x, lo, F) if columns else x,)
         for layer in self.layers:
             h = layer(parts)  # (G, n, hidden/2)
             pooled = jnp.maximum(seg_max(h), 0.0)  # (G, S + 1, hidden/2)
