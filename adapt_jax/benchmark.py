@@ -704,7 +704,7 @@ class Plan:
     agents: tuple[int, int] = (8, 40)
     lanes: tuple[int, int] = (80, 200)
     distinct_batches: int = 2  # train steps cycle over this many different batches
-    train_repeats: int = 3
+    train_repeats: int = 5
     small_train_repeats: int = 7  # for batches of 16 or fewer: cheap, and noisier than batch 64
     train_warmup: int = 1
     round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
