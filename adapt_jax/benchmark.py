@@ -705,7 +705,7 @@ class Plan:
     lanes: tuple[int, int] = (80, 200)
     distinct_batches: int = 2  # train steps cycle over this many different batches
     train_repeats: int = 5
-    small_train_repeats: int = 7  # for batches of 16 or fewer: cheap, and noisier than batch 64
+    small_train_repeats: int = 5  # for batches of 16 or fewer (7 before the sixth stop)
     train_warmup: int = 1
     round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
     predict_repeats: int = 3
