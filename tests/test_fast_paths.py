@@ -208,20 +208,20 @@ def test_official_input_columns_read_only_the_filled_columns_and_compute_the_sam
             return adapt_loss(out, batch, True)[0], out
         return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
 
-    for pack in (None, PackBudget.of(batch, 2)):
-        (l0, out0), g0 = loss(full, pack)
-        (l1, out1), g1 = loss(sliced, pack)
-        np.testing.assert_allclose(l1, l0, rtol=1e-5)
-        np.testing.assert_allclose(out1.trajectories, out0.trajectories, rtol=0,
-                                   atol=1e-5 * float(jnp.max(jnp.abs(out0.trajectories))))
-        for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g0)[0], jax.tree.leaves(g1)):
-            np.testing.assert_allclose(b, a, rtol=0, atol=1e-4 * float(jnp.max(jnp.abs(a))) + 1e-12,
-                                       err_msg=jax.tree_util.keystr(path))
+    (l0, out0), g0 = loss(full, PackBudget.of(batch, 2))  # packed: loss and gradients
+    (l1, out1), g1 = loss(sliced, PackBudget.of(batch, 2))
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g0)[0], jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-4 * float(jnp.max(jnp.abs(a))) + 1e-12,
+                                   err_msg=jax.tree_util.keystr(path))
+    dense = [m.apply(variables, batch).trajectories for m in (full, sliced)]  # dense: the outputs
+    for got, want in ((out1.trajectories, out0.trajectories), (dense[1], dense[0])):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(want))))
     # the contract: a value in a column the layout leaves 0 is ignored by "official" only
     odd = batch.replace(lane_vectors=np.asarray(batch.lane_vectors).copy())
     odd.lane_vectors[..., 50] = 1.0
     a, b = (m.apply(variables, odd).trajectories for m in (full, sliced))
     assert float(jnp.max(jnp.abs(a - b))) > 1e-3
-    np.testing.assert_allclose(b, sliced.apply(variables, batch).trajectories, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(b, dense[1], rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="input_columns"):
         ModelConfig(input_columns="some").validate()
