@@ -447,13 +447,15 @@ class JaxSystem:
         devices, micro = self.layout(batch_size)
         if (devices, micro) not in self._forwards:
             jax = self.jax
-            from adapt_jax.train import merge_microbatches, split_microbatches
+            from adapt_jax.train import merge_microbatches, microbatch
 
             def forward(params, batch, pack):
                 apply = lambda b: self.model.apply({"params": params}, b, deterministic=True, pack=pack)  # noqa: E731
                 if micro == 1:
                     return apply(batch)
-                return merge_microbatches(jax.lax.map(apply, split_microbatches(batch, micro)))
+                # microbatch j sliced inside the loop: no transposed copy of the whole batch
+                j = jax.numpy.arange(micro)
+                return merge_microbatches(jax.lax.map(lambda j: apply(microbatch(batch, j, micro)), j))
 
             repl, data = self._sharding(devices)
             if repl is not None and self.config.cpu_kernels:  # each device its rows (adapt_jax.kernels)
