@@ -20,11 +20,25 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr float kMask = -10000.f;
-// exp(x) for x <= 0, exactly 0 below kFloor: libmvec's vector expf takes a scalar path for
-// arguments out of range, as every masked score is (exp(-10000) is 0 in float32 anyway).
+// exp(x) for x <= 0, exactly 0 below kFloor (exp(-10000), every masked score, is 0 in
+// float32 anyway), inline so that the loops around it keep their registers: x = n·ln2 + r,
+// |r| <= ln2/2, Cephes' degree-7 polynomial for e^r (within 2 ulp of expf), times 2^n.
 constexpr float kFloor = -87.f;
-inline float exp_neg(float x) {  // a select would let the compiler drop the clamp
-  return std::exp(std::max(x, kFloor)) * static_cast<float>(x >= kFloor);
+inline __m512 exp_neg(__m512 x) {
+  const __mmask16 live = _mm512_cmp_ps_mask(x, _mm512_set1_ps(kFloor), _CMP_GE_OQ);
+  x = _mm512_max_ps(x, _mm512_set1_ps(kFloor));
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 y = _mm512_set1_ps(1.9875691500e-4f);
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.3981999507e-3f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(8.3334519073e-3f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(4.1665795894e-2f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(1.6666665459e-1f));
+  y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.0000001201e-1f));
+  y = _mm512_fmadd_ps(y, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.f)));
+  return _mm512_maskz_scalef_ps(live, y, n);
 }
 
 inline uint32_t fmix32(uint32_t h) {
@@ -115,7 +129,7 @@ inline void add_outer(const float* __restrict w, int64_t Kp, const __m512* x, in
 
 // Softmax probabilities of R score rows in place, after adding their mask rows (bias, the
 // model's (1 - mask) * -10000 on the scene's keys, -3e38 on the padding to Kp). The row max
-// and sum go to m[r], l[r] (given = true: use those instead).
+// and sum go to m[r], l[r] (given = true: use those instead, in one pass).
 template <int R>
 inline void softmax_rows(float* __restrict s, const float* __restrict bias, int64_t Kp, float* m, float* l,
                          bool given) {
@@ -123,23 +137,28 @@ inline void softmax_rows(float* __restrict s, const float* __restrict bias, int6
     float* x = s + r * Kp;
     const float* b = bias + r * Kp;
     __m512 vmax = _mm512_set1_ps(-3.0e38f);
-    for (int64_t j = 0; j < Kp; j += 16) {  // explicit: GCC left `reduction(max)` scalar
+    for (int64_t j = 0; j < Kp; j += 16) {
       const __m512 xj = _mm512_add_ps(_mm512_loadu_ps(x + j), _mm512_loadu_ps(b + j));
       _mm512_storeu_ps(x + j, xj);
       vmax = _mm512_max_ps(vmax, xj);
     }
-    if (!given) m[r] = _mm512_reduce_max_ps(vmax);
-    const float mx = m[r];
-    float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-    for (int64_t j = 0; j < Kp; ++j) {
-      x[j] = exp_neg(x[j] - mx);
-      sum += x[j];
+    if (given) {
+      const __m512 mx = _mm512_set1_ps(m[r]), inv = _mm512_set1_ps(1.f / l[r]);
+      for (int64_t j = 0; j < Kp; j += 16)
+        _mm512_storeu_ps(x + j, _mm512_mul_ps(exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + j), mx)), inv));
+      continue;
     }
-    if (!given) l[r] = sum;
-    const float ls = l[r];
-#pragma omp simd
-    for (int64_t j = 0; j < Kp; ++j) x[j] = x[j] / ls;
+    m[r] = _mm512_reduce_max_ps(vmax);
+    const __m512 mx = _mm512_set1_ps(m[r]);
+    __m512 vsum = _mm512_setzero_ps();
+    for (int64_t j = 0; j < Kp; j += 16) {
+      const __m512 e = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + j), mx));
+      _mm512_storeu_ps(x + j, e);
+      vsum = _mm512_add_ps(vsum, e);
+    }
+    l[r] = _mm512_reduce_add_ps(vsum);
+    const __m512 inv = _mm512_set1_ps(1.f / l[r]);
+    for (int64_t j = 0; j < Kp; j += 16) _mm512_storeu_ps(x + j, _mm512_mul_ps(_mm512_loadu_ps(x + j), inv));
   }
 }
 
@@ -226,24 +245,43 @@ struct Scene {
   }
 };
 
-// keep[r * Kp + j] = 1 / (1 - rate) or 0 from the hash of the probability's flat index in
-// the padded tensor, as model/dropout.py draws it.
+inline __m512i fmix32(__m512i h) {
+  h = _mm512_xor_si512(h, _mm512_srli_epi32(h, 16));
+  h = _mm512_mullo_epi32(h, _mm512_set1_epi32(static_cast<int>(0x85EBCA6Bu)));
+  h = _mm512_xor_si512(h, _mm512_srli_epi32(h, 13));
+  h = _mm512_mullo_epi32(h, _mm512_set1_epi32(static_cast<int>(0xC2B2AE35u)));
+  return _mm512_xor_si512(h, _mm512_srli_epi32(h, 16));
+}
+
+// keep[r * Kp / 16 + b]: bit i set when probability (r, 16 b + i) is kept, from the hash of
+// its flat index in the padded tensor, as model/dropout.py draws it; 0 past the scene's keys.
 template <int R>
-inline void keep_rows(const Common& c, const Scene& S, const uint64_t* hash_rows, float* __restrict keep) {
-  const int32_t* __restrict cols = S.hcols.data();
-  const int64_t Kc = S.Kc, Kp = S.Kp;  // locals: through the references GCC left the loop scalar
-  const uint32_t s0 = c.s0, s1 = c.s1, thr = c.thr;
-  const float scale = c.inv_keep;
+inline void keep_rows(const Common& c, const Scene& S, const uint64_t* hash_rows, __mmask16* __restrict keep) {
+  const int32_t* cols = S.hcols.data();
+  const int64_t Kc = S.Kc, W = S.Kp / 16;
+  const __m512i s0 = _mm512_set1_epi32(static_cast<int>(c.s0)), s1 = _mm512_set1_epi32(static_cast<int>(c.s1));
+  const __m512i thr = _mm512_set1_epi32(static_cast<int>(c.thr)), phi = _mm512_set1_epi32(static_cast<int>(0x9E3779B9u));
   for (int r = 0; r < R; ++r) {
     const uint32_t base = static_cast<uint32_t>(hash_rows[r] * static_cast<uint64_t>(c.kpad));
-    float* __restrict k = keep + r * Kp;
-#pragma omp simd
-    for (int64_t j = 0; j < Kc; ++j) {
-      const uint32_t bits = fmix32(fmix32((base + static_cast<uint32_t>(cols[j])) * 0x9E3779B9u + s0) ^ s1);
-      k[j] = bits >= thr ? scale : 0.f;
+    const __m512i vb = _mm512_set1_epi32(static_cast<int>(base));
+    for (int64_t w = 0; w < W; ++w) {
+      const int64_t left = Kc - 16 * w;
+      const __mmask16 valid = left >= 16 ? static_cast<__mmask16>(0xFFFF)
+                                         : static_cast<__mmask16>((1u << std::max<int64_t>(left, 0)) - 1u);
+      const __m512i col = _mm512_maskz_loadu_epi32(valid, cols + 16 * w);
+      const __m512i h = fmix32(_mm512_xor_si512(
+          fmix32(_mm512_add_epi32(_mm512_mullo_epi32(_mm512_add_epi32(vb, col), phi), s0)), s1));
+      keep[r * W + w] = valid & _mm512_cmpge_epu32_mask(h, thr);
     }
-    for (int64_t j = Kc; j < Kp; ++j) k[j] = 0.f;
   }
+}
+
+// x[r * Kp + j] *= 1 / (1 - rate) where kept, else 0 (out may be x).
+template <int R>
+inline void apply_keep(const Common& c, const __mmask16* keep, int64_t Kp, const float* x, float* out) {
+  const __m512 scale = _mm512_set1_ps(c.inv_keep);
+  for (int64_t i = 0; i < R * Kp / 16; ++i)
+    _mm512_storeu_ps(out + 16 * i, _mm512_maskz_mul_ps(keep[i], _mm512_loadu_ps(x + 16 * i), scale));
 }
 
 // The scene's keys of head h transposed and zero-padded: dst (16, Kp) from src (N, K, H, 16).
@@ -274,7 +312,7 @@ inline void row_index(const Common& c, const Scene& S, int64_t h, size_t t, int6
 
 template <int R>
 __attribute__((noinline)) void forward_rows(const Common& c, const Scene& S, int64_t h, size_t t, const float* qp, const float* kT,
-                  const float* vc, float* s, float* keep, float* out, float* mx, float* sm) {
+                  const float* vc, float* s, __mmask16* keep, float* out, float* mx, float* sm) {
   int64_t at[R], stat[R];
   uint64_t hash[R];
   row_index<R>(c, S, h, t, at, stat, hash);
@@ -286,8 +324,7 @@ __attribute__((noinline)) void forward_rows(const Common& c, const Scene& S, int
   softmax_rows<R>(s, S.bias.data() + t * S.Kp, S.Kp, m, l, false);
   if (c.drop) {
     keep_rows<R>(c, S, hash, keep);
-#pragma omp simd
-    for (int64_t j = 0; j < R * S.Kp; ++j) s[j] *= keep[j];
+    apply_keep<R>(c, keep, S.Kp, s, s);
   }
   __m512 o[R];
   weighted_rows<R>(s, S.Kp, vc, S.Kc, o);
@@ -301,7 +338,7 @@ __attribute__((noinline)) void forward_rows(const Common& c, const Scene& S, int
 template <int R>
 __attribute__((noinline)) void backward_rows(const Common& c, const Scene& S, int64_t h, size_t t, const float* qp, const float* gp,
                    const float* mxp, const float* smp, const float* kT, const float* vT, const float* kc, float* p,
-                   float* keep, float* dp, float* dkh, float* dvh, float* dq) {
+                   __mmask16* keep, float* dp, float* dkh, float* dvh, float* dq) {
   int64_t at[R], stat[R];
   uint64_t hash[R];
   row_index<R>(c, S, h, t, at, stat, hash);
@@ -319,19 +356,15 @@ __attribute__((noinline)) void backward_rows(const Common& c, const Scene& S, in
   }
   dots<R>(qs, kT, Kp, p);
   softmax_rows<R>(p, S.bias.data() + t * Kp, Kp, m, l, true);
-  if (c.drop) keep_rows<R>(c, S, hash, keep);
   if (c.drop) {  // dv_j += (p keep)_rj g_r, with dp as scratch for p keep
-#pragma omp simd
-    for (int64_t j = 0; j < R * Kp; ++j) dp[j] = p[j] * keep[j];
+    keep_rows<R>(c, S, hash, keep);
+    apply_keep<R>(c, keep, Kp, p, dp);
     add_outer<R>(dp, Kp, gv, S.Kc, dvh);
   } else {
     add_outer<R>(p, Kp, gv, S.Kc, dvh);
   }
   dots<R>(gs, vT, Kp, dp);  // g_r . v_j
-  if (c.drop) {
-#pragma omp simd
-    for (int64_t j = 0; j < R * Kp; ++j) dp[j] *= keep[j];
-  }
+  if (c.drop) apply_keep<R>(c, keep, Kp, dp, dp);
   for (int r = 0; r < R; ++r) {
     float* pr = p + r * Kp;
     float* dr = dp + r * Kp;
@@ -353,7 +386,8 @@ struct Forward {
   const Common& c;
   const float *q, *k, *v;
   float *out, *mx, *sm;
-  std::vector<float> kT, vc, s, keep;
+  std::vector<float> kT, vc, s;
+  std::vector<__mmask16> keep;
 
   void zero() {  // queries without a key keep these
     std::fill(out, out + c.N * c.Q * c.H * 16, 0.f);
@@ -363,7 +397,7 @@ struct Forward {
 
   void scene(const Scene& S) {
     if (S.rows.empty()) return;
-    kT.resize(16 * S.Kp), vc.resize(16 * S.Kc), s.resize(kRows * S.Kp), keep.resize(kRows * S.Kp);
+    kT.resize(16 * S.Kp), vc.resize(16 * S.Kc), s.resize(kRows * S.Kp), keep.resize(kRows * S.Kp / 16);
     for (int64_t h = 0; h < c.H; ++h) {
       transpose_keys(k, c, S, h, kT.data());
       gather_rows(v, c, S, h, vc.data());
@@ -380,7 +414,8 @@ struct Backward {
   const Common& c;
   const float *q, *k, *v, *mx, *sm, *g;
   float *dq, *dk, *dv;
-  std::vector<float> kT, vT, kc, p, keep, dp, dkh, dvh;
+  std::vector<float> kT, vT, kc, p, dp, dkh, dvh;
+  std::vector<__mmask16> keep;
 
   void zero() {
     std::fill(dq, dq + c.N * c.Q * c.H * 16, 0.f);
@@ -391,7 +426,7 @@ struct Backward {
   void scene(const Scene& S) {
     if (S.rows.empty()) return;
     kT.resize(16 * S.Kp), vT.resize(16 * S.Kp), kc.resize(16 * S.Kc), p.resize(kRows * S.Kp),
-        keep.resize(kRows * S.Kp), dp.resize(kRows * S.Kp), dkh.resize(16 * S.Kc), dvh.resize(16 * S.Kc);
+        keep.resize(kRows * S.Kp / 16), dp.resize(kRows * S.Kp), dkh.resize(16 * S.Kc), dvh.resize(16 * S.Kc);
     for (int64_t h = 0; h < c.H; ++h) {
       transpose_keys(k, c, S, h, kT.data());
       transpose_keys(v, c, S, h, vT.data());
