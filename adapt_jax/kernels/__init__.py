@@ -40,13 +40,12 @@ import numpy as np
 from adapt_jax.model.mlp import LN_EPS
 
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-std=c++17", "-fPIC", "-w")
-# source -> (its extra compile flags, its XLA FFI handlers). -ffast-math gives the attention
-# kernel libmvec's vector expf (it clamps the argument itself); the link step goes without
-# it, so that crtfastmath, whose load would flush subnormals to zero in the whole process,
-# is not linked in. LayerNorm keeps IEEE rounding.
+# source -> (its extra compile flags, its XLA FFI handlers). No -ffast-math anywhere: its
+# crtfastmath would flush subnormals to zero in the whole process (the attention kernel
+# has its own inline exp instead of libmvec's, which needed it).
 SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnReluBackward")),
-           "attention.cc": (("-ffast-math",), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
-                                            "AdaptRaggedAttnBackward")),
+           "attention.cc": ((), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
+                                 "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",))}
 
 
