@@ -172,10 +172,13 @@ _DEVICES_SCRIPT = textwrap.dedent("""
         np.savez(os.path.join({out!r}, f"params{{name}}.npz"),
                  *[np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))])
         out[name] = dict(losses=losses, norms=norms, step=int(state.step), all_reduces=shapes)
+        if name == "1":
+            trained = jax.device_get(state.params)
     # prediction (`adapt-jax predict`'s step) sharded over the 4 devices vs on one, and with
-    # the C++ kernels on 4 devices (under shard_map)
+    # the C++ kernels on 4 devices (under shard_map), all with the parameters the one-device
+    # step trained (the same on every machine, with or without the kernels)
     from adapt_jax.evaluate import make_predict_step
-    variables = {{"params": jax.device_get(state.params)}}
+    variables = {{"params": trained}}
     preds = {{}}
     runs = [(1, model), (4, model)] + ([("4kern", variants[-1][2])] if out["kernels"] is None else [])
     for n, m_ in runs:
@@ -191,6 +194,7 @@ _DEVICES_SCRIPT = textwrap.dedent("""
             out[f"predict_traj_diff_{{n}}"] = float(np.abs(preds[n][0] - preds[1][0])[real].max())
             out[f"predict_prob_diff_{{n}}"] = float(np.abs(preds[n][1] - preds[1][1])[real].max())
     out["predict_traj_scale"] = float(np.abs(preds[1][0])[real].max())
+    out["predict_prob_scale"] = float(np.abs(preds[1][1])[real].max())
     try:
         T.check_batch_size(6, T.make_mesh())
         out["error"] = None
@@ -226,10 +230,14 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     (flat,) = out["4flat"]["all_reduces"]
     assert flat.startswith("f32[") and flat.count(",") == 0, flat
     assert out["error"] is not None and "train.batch_size=6 is not divisible by the 4 devices" in out["error"]
-    assert out["predict_traj_scale"] > 1.0
+    assert out["predict_traj_scale"] > 1.0 and out["predict_prob_scale"] > 0.2
+    # Both to 1e-5 of their scale, as the losses and parameters above. The programs differ in
+    # float32 reduction order only; the mode probabilities differed by 3.6e-7 to 1.13e-6
+    # (plain and kernel models, two kernel builds, two parameter sets), which an absolute 1e-6
+    # did not hold.
     for n in ("4",) + (("4kern",) if out["kernels"] is None else ()):  # else: test_kernels.py skips, saying why
         assert out[f"predict_traj_diff_{n}"] <= 1e-5 * out["predict_traj_scale"], out
-        assert out[f"predict_prob_diff_{n}"] <= 1e-6, out
+        assert out[f"predict_prob_diff_{n}"] <= 1e-5 * out["predict_prob_scale"], out
     if out["kernels"] is None:
         (flat,) = out["4kern"]["all_reduces"]  # the kernels' sharded step: one flat buffer
         assert flat.startswith("f32[") and flat.count(",") == 0, flat

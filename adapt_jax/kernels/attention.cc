@@ -22,7 +22,8 @@ namespace {
 constexpr float kMask = -10000.f;
 // exp(x) for x <= 0, exactly 0 below kFloor (exp(-10000), every masked score, is 0 in
 // float32 anyway), inline so that the loops around it keep their registers: x = n·ln2 + r,
-// |r| <= ln2/2, Cephes' degree-7 polynomial for e^r (within 2 ulp of expf), times 2^n.
+// |r| <= ln2/2, Cephes' polynomial for e^r, times 2^n. Within 1 ulp of the correctly rounded
+// exp on every 7th float of [-87, 0] (checked against double-precision exp).
 constexpr float kFloor = -87.f;
 inline __m512 exp_neg(__m512 x) {
   const __mmask16 live = _mm512_cmp_ps_mask(x, _mm512_set1_ps(kFloor), _CMP_GE_OQ);
@@ -39,14 +40,6 @@ inline __m512 exp_neg(__m512 x) {
   y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(5.0000001201e-1f));
   y = _mm512_fmadd_ps(y, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.f)));
   return _mm512_maskz_scalef_ps(live, y, n);
-}
-
-inline uint32_t fmix32(uint32_t h) {
-  h ^= h >> 16;
-  h *= 0x85EBCA6Bu;
-  h ^= h >> 13;
-  h *= 0xC2B2AE35u;
-  return h ^ (h >> 16);
 }
 
 struct Dims {
