@@ -1,6 +1,6 @@
 """The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
-LayerNorm, the attention core with its hashed dropout, and the whole model, values and
-gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
+LayerNorm, the attention core with its hashed dropout, the fused inference attention block
+and polyline subgraph, and the whole model, values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
 rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
 gradients 1e-4 of the largest, as the torch parity tests."""
 from __future__ import annotations
@@ -185,6 +185,86 @@ def test_packed_attention_kernel_matches_the_padded_one(deterministic):
     g_real = jnp.where(jnp.asarray(q_real.reshape(G * S, Q))[:, :, None, None], g, 0.0)
     g_packed = take(g_real, qi) * (jnp.asarray(qi) < real.shape[1])[..., None, None]
     _close(vjp1(g_packed), vjp0(g_real))
+
+
+def _rows(counts: np.ndarray, n: int) -> np.ndarray:
+    """(G, S) real rows per scene -> (G, n) int32 scene ids of packed rows (S for unused)."""
+    G, S = counts.shape
+    return np.stack([np.concatenate([np.repeat(np.arange(S), c), np.full(n - c.sum(), S)])
+                     for c in counts]).astype(np.int32)
+
+
+@pytest.mark.parametrize("hidden, heads", [(128, 8), (32, 2)])
+def test_fused_attention_block_matches_the_flax_block(hidden, heads):
+    # 2 groups of 3 scenes: a scene without keys, one without queries, unused rows at the end;
+    # 41 query rows (off the kernel's 18-row chunks and 4-row tiles), 23 keys (off 16)
+    from adapt_jax.model.attention import AttentionBlock
+    from adapt_jax.model.interaction import PackedRows
+
+    rng = np.random.default_rng(6)
+    qc, kc = np.array([[9, 20, 7], [15, 0, 12]]), np.array([[8, 0, 11], [5, 9, 4]])
+    nq, nk = 41, 23
+    q_scene, k_scene = _rows(qc, nq), _rows(kc, nk)
+    slot = lambda ids: jnp.asarray(np.tile(np.arange(ids.shape[1], dtype=np.int32), (2, 1)))  # noqa: E731
+    rows = (PackedRows(jnp.asarray(q_scene), slot(q_scene), 3, nq), PackedRows(jnp.asarray(k_scene), slot(k_scene), 3, nk))
+    x = jnp.asarray(rng.standard_normal((2, nq, hidden)), jnp.float32)
+    kv = jnp.asarray(rng.standard_normal((2, nk, hidden)), jnp.float32)
+    fused, plain = (AttentionBlock(hidden, heads, 0.1, kernels=True, fused=f) for f in (True, False))
+    params = plain.init(jax.random.PRNGKey(0), x, kv, rows)["params"]
+    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
+    g = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
+
+    def value_and_grads(module):
+        def loss(params, x, kv):
+            out = module.apply({"params": params}, x, kv, rows, True)
+            return (out * g).sum(), out
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, x, kv)
+
+    (_, out), grads = value_and_grads(fused)
+    (_, out0), grads0 = value_and_grads(plain)
+    assert float(jnp.abs(out0).max()) > 0.5
+    _close(out, out0)
+    _close(grads, grads0)  # the fused forward's gradient is the flax path's
+    np.testing.assert_array_equal(np.isfinite(np.asarray(out)), True)
+
+
+@pytest.mark.parametrize("hidden, columns", [(128, None), (128, (118, 128)), (32, (0, 10))])
+def test_fused_subgraph_matches_the_packed_subgraph(hidden, columns):
+    # 2 groups of 2 scenes of 30 polylines (some without vectors) of up to 9 vectors: chunks of
+    # whole polylines across the kernel's 48-row target; the fused path in inference only
+    from adapt_jax.model.subgraph import PolylineSubgraph, pack_budget
+
+    rng = np.random.default_rng(7)
+    B, P, V, F = 4, 30, 9, 128
+    mask = np.arange(V) < rng.integers(0, V + 1, (B, P))[..., None]
+    vectors = rng.standard_normal((B, P, V, F)).astype(np.float32)
+    if columns is not None:
+        keep = np.zeros(F, bool)
+        keep[columns[0]:columns[1]] = True
+        vectors *= keep
+    vectors = jnp.asarray(vectors * mask[..., None])
+    mask = jnp.asarray(mask)
+    pack = pack_budget(np.asarray(mask), groups=2)
+    fused, plain = (PolylineSubgraph(hidden, 3, kernels=True, fused=f) for f in (True, False))
+    params = plain.init(jax.random.PRNGKey(1), vectors, mask, pack, columns)["params"]
+    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
+    g = jnp.asarray(rng.standard_normal((B, P, hidden)), jnp.float32)
+
+    def value_and_grads(module):
+        def loss(params, vectors):
+            out = module.apply({"params": params}, vectors, mask, pack, columns, True)
+            return (out * g).sum(), out
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(params, vectors)
+
+    (_, out), grads = value_and_grads(fused)
+    (_, out0), grads0 = value_and_grads(plain)
+    assert float(jnp.abs(out0).max()) > 0.5
+    _close(out, out0)
+    _close(grads, grads0)
+    empty = ~np.asarray(mask).any(-1)
+    assert empty.any() and float(jnp.abs(out[empty]).max()) == 0.0
 
 
 def test_loading_the_kernels_keeps_subnormal_floats():

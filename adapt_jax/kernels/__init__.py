@@ -46,7 +46,9 @@ FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "
 SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnReluBackward")),
            "attention.cc": ((), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
                                  "AdaptRaggedAttnBackward")),
-           "weight_grad.cc": ((), ("AdaptWeightGrad",))}
+           "weight_grad.cc": ((), ("AdaptWeightGrad",)),
+           "block.cc": ((), ("AdaptBlockInfer",)),
+           "subgraph.cc": ((), ("AdaptSubgraphInfer",))}
 
 
 def _cache_dir() -> Path:
@@ -96,6 +98,8 @@ def _build(cxx: str, source: str, extra: tuple[str, ...]):
     path = Path(__file__).with_name(source)
     flags = (*FLAGS, *extra, f"-I{jax.ffi.include_dir()}")
     key = hashlib.sha256(path.read_bytes())
+    for header in sorted(path.parent.glob("*.h")):  # the sources' shared pieces
+        key.update(header.read_bytes())
     # -march=native: the CPU's features are part of what was built
     key.update(" ".join((cxx, *flags, importlib.metadata.version("jaxlib"), *sorted(_cpu_flags()))).encode())
     lib = _cache_dir() / f"{path.stem}-{key.hexdigest()[:16]}.so"
@@ -267,3 +271,52 @@ def ragged_attention_core(q: jax.Array, k: jax.Array, v: jax.Array, q_scene: jax
 
 
 ragged_attention_core.defvjp(_ragged_forward, _ragged_backward)
+
+
+# --------------------------------------------------------------------------- fused inference
+
+BLOCK_WEIGHTS = ("multiheadattention/query/kernel", "multiheadattention/query/bias", "multiheadattention/key/kernel",
+                 "multiheadattention/value/kernel", "multiheadattention/value/bias",
+                 "multiheadattention/last_projection/kernel", "multiheadattention/last_projection/bias",
+                 "norm1/scale", "norm1/bias", "ffn_layer/layer1/kernel", "ffn_layer/layer1/bias",
+                 "ffn_layer/norm/scale", "ffn_layer/norm/bias", "ffn_layer/layer2/kernel", "ffn_layer/layer2/bias",
+                 "norm2/scale", "norm2/bias")
+
+
+def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_scene: jax.Array,
+                    scenes: int) -> jax.Array:
+    """The forward pass of `adapt_jax.model.attention.AttentionBlock` on packed rows without
+    dropout, in one C++ call that shares its chunks with idle threads of XLA's pool: params
+    the block's parameters (`BLOCK_WEIGHTS`), x (G, nQ, D) the query rows, kv (G, nK, D) the
+    key rows, q_scene (G, nQ) and k_scene (G, nK) int32 their scenes in the group (ascending;
+    ids >= `scenes` are unused rows) -> (G, nQ, D). Not differentiable by itself."""
+    def get(path):
+        node = params
+        for name in path.split("/"):
+            node = node[name]
+        return node
+
+    return _ffi_call("AdaptBlockInfer", jax.ShapeDtypeStruct(x.shape, x.dtype), x, kv, q_scene, k_scene,
+                     *(get(p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes))
+
+
+def polyline_subgraph(params, x: jax.Array, seg: jax.Array, polylines: int, hidden: int,
+                      columns: Optional[tuple[int, int]] = None) -> jax.Array:
+    """The forward pass of `adapt_jax.model.subgraph.PolylineSubgraph` on packed vectors in
+    one C++ call shared with the helper threads: params its parameters (layers_0 ...), x
+    (G, n, F) the real vectors (the columns [start, stop) of the vector width when `columns`
+    is given, else all), seg (G, n) int32 their polyline in the group (ascending; ids >=
+    `polylines` are unused slots) -> (G, polylines, hidden), 0 for polylines without
+    vectors. Not differentiable by itself."""
+    weights = []
+    for i in range(len(params)):
+        layer = params[f"layers_{i}"]
+        w1 = layer["layer1"]["kernel"]
+        if i == 0:
+            own, pooled = (w1 if columns is None else w1[columns[0]:columns[1]]), w1
+        else:
+            own, pooled = w1[:hidden // 2], w1[hidden // 2:]
+        weights += [own, pooled, layer["layer1"]["bias"], layer["norm"]["scale"], layer["norm"]["bias"],
+                    layer["layer2"]["kernel"], layer["layer2"]["bias"]]
+    out = jax.ShapeDtypeStruct((x.shape[0], polylines, hidden), x.dtype)
+    return _ffi_call("AdaptSubgraphInfer", out, x, seg, *weights, polylines=np.int64(polylines))

@@ -178,9 +178,9 @@ class ADAPT(nn.Module):
         agent_encoder = self.agent_subgraph if self.config.subgraphs == "dual" else self.lane_subgraph
         official = self.config.input_columns == "official"
         agents = agent_encoder(batch.agent_vectors, batch.agent_vector_mask, pack and pack.agents,
-                               OFFICIAL_AGENT_COLUMNS if official else None)  # (..., A, D)
+                               OFFICIAL_AGENT_COLUMNS if official else None, deterministic)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,
-                                   OFFICIAL_LANE_COLUMNS if official else None)  # (..., L, D)
+                                   OFFICIAL_LANE_COLUMNS if official else None, deterministic)  # (..., L, D)
         if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
             agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)

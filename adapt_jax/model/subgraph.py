@@ -20,6 +20,7 @@ Two layouts compute the same function:
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Optional
 
@@ -94,15 +95,20 @@ class PolylineSubgraph(nn.Module):
     hidden: int = 128
     depth: int = 3
     kernels: bool = False  # C++ LayerNorms (model.cpu_kernels)
+    fused: bool = True  # with `kernels`, inference in one C++ call
 
     def setup(self):
         self.layers = [MLP(self.hidden // 2, kernels=self.kernels) for _ in range(self.depth)]
 
     def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None,
-                 columns: Optional[tuple[int, int]] = None) -> jax.Array:
+                 columns: Optional[tuple[int, int]] = None, inference: bool = False) -> jax.Array:
         """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden).
         `columns` [start, stop): the only columns of F that may be nonzero; the first layer
-        reads just those (model.input_columns)."""
+        reads just those (model.input_columns). `inference` with `kernels` and a pack: the
+        forward pass in one C++ call (`kernels.polyline_subgraph`)."""
+        if (pack is not None and inference and self.kernels and self.fused and not self.is_initializing()
+                and self.hidden % 32 == 0):
+            return _fused_subgraph((self.hidden, self.depth, *pack, columns), self.variables["params"], vectors, mask)
         if pack is not None:
             return self._packed(vectors, mask, *pack, columns)
         parts = (_slab(vectors, columns),)
@@ -115,27 +121,61 @@ class PolylineSubgraph(nn.Module):
 
     def _packed(self, vectors: jax.Array, mask: jax.Array, G: int, n: int,
                 columns: Optional[tuple[int, int]] = None) -> jax.Array:
-        *lead, P, V, F = vectors.shape
-        B = int(np.prod(lead, dtype=np.int64))
-        if B % G:
-            raise ValueError(f"pack: {B} scenes are not divisible into {G} groups")
-        S = B // G * P  # polylines per group; segment S collects the unused slots
-        flat = mask.reshape(G, S * V)
-        check_budget(flat, n, "vector")
-        idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
-        lo, hi = columns or (0, F)
-        x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
-        seg = idx // V  # (G, n) polyline id within the group, S for unused slots
+        x, seg, S = _pack_vectors(vectors, mask, G, n, columns)
 
         def seg_max(h):  # (G, n, D) -> (G, S + 1, D)
             return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1,
                                                              indices_are_sorted=True))(h, seg)
 
-        parts = (Slab(x, lo, F) if columns else x,)
+        parts = (Slab(x, columns[0], vectors.shape[-1]) if columns else x,)
         for layer in self.layers:
             h = layer(parts)  # (G, n, hidden/2)
             pooled = jnp.maximum(seg_max(h), 0.0)  # (G, S + 1, hidden/2)
             parts = (h, Gathered(pooled, seg))
         out = jnp.concatenate([seg_max(h), pooled], axis=-1)[:, :S]  # (G, S, hidden)
-        out = out.reshape(*lead, P, self.hidden)
+        out = out.reshape(*vectors.shape[:-2], self.hidden)
         return jnp.where(jnp.any(mask, axis=-1, keepdims=True), out, 0.0)
+
+
+def _pack_vectors(vectors, mask, G: int, n: int, columns):
+    """The real vectors of (..., P, V, F) under mask (..., P, V) in G groups of n slots ->
+    x (G, n, F or the columns' width), seg (G, n) their polyline in the group (S for unused
+    slots), S the polylines per group."""
+    *lead, P, V, F = vectors.shape
+    B = int(np.prod(lead, dtype=np.int64))
+    if B % G:
+        raise ValueError(f"pack: {B} scenes are not divisible into {G} groups")
+    S = B // G * P  # polylines per group; segment S collects the unused slots
+    flat = mask.reshape(G, S * V)
+    check_budget(flat, n, "vector")
+    idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
+    lo, hi = columns or (0, F)
+    x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
+    return x, (idx // V).astype(jnp.int32), S
+
+
+# Inference (model.cpu_kernels): the packed forward in one C++ call, differentiated through
+# the module's own packed path.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_subgraph(static, params, vectors, mask):
+    from adapt_jax import kernels
+
+    hidden, _, G, n, columns = static
+    x, seg, S = _pack_vectors(vectors, mask, G, n, columns)
+    out = kernels.polyline_subgraph(params, x, seg, S, hidden, columns)  # (G, S, hidden)
+    return out.reshape(*vectors.shape[:-2], hidden)
+
+
+def _fused_subgraph_fwd(static, params, vectors, mask):
+    return _fused_subgraph(static, params, vectors, mask), (params, vectors, mask)
+
+
+def _fused_subgraph_bwd(static, res, g):
+    hidden, depth, G, n, columns = static
+    params, vectors, mask = res
+    module = PolylineSubgraph(hidden, depth, kernels=True, fused=False, parent=None)
+    _, vjp = jax.vjp(lambda p, v: module.apply({"params": p}, v, mask, (G, n), columns), params, vectors)
+    return (*vjp(g), None)
+
+
+_fused_subgraph.defvjp(_fused_subgraph_fwd, _fused_subgraph_bwd)

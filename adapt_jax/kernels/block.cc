@@ -1,0 +1,212 @@
+// The forward pass of one attention block of adapt_jax/model/attention.py on packed rows
+// (model.cpu_kernels, inference), fused into one call whose chunks the process's helper threads share (dense.h):
+//   q = x Wq + bq, k = kv Wk, v = kv Wv + bv (heads of 16), every query attends to every
+//   key of its scene (softmax(q kᵀ / 4), no dropout), a = ctx Wo + bo,
+//   x1 = LN1(a + x), out = LN2(W2ᵀ relu(LN(x1 W1 + b1)) + b2 + x1).
+// Phase 1 projects the keys and values (chunks of key rows), phase 2 runs everything else
+// on chunks of query rows, which need no other query row. Rows without keys (unused pack
+// rows, scenes without keys) get a zero context, as in the training kernels.
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include <immintrin.h>
+
+#include "xla/ffi/api/ffi.h"
+#include "attention_tiles.h"
+#include "dense.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using namespace adapt;
+
+constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // tiles of 6 rows
+constexpr int kTile = 4;  // query rows per score tile
+constexpr float kEps = 1e-5f;
+
+enum Weight { Wq, Bq, Wk, Wv, Bv, Wo, Bo, N1s, N1b, W1, B1, Nfs, Nfb, W2, B2, N2s, N2b, kWeights };
+
+// Per group: each scene's rows [q0, q1) and keys [k0, k1) in the packed arrays, and its keys'
+// offset in the transposed-key and value scratch (in padded key columns).
+struct Ranges {
+  std::vector<int64_t> q0, q1, k0, k1, col;
+};
+
+struct Block {
+  int64_t G, nQ, nK, D, H, scenes, width;  // width: padded key columns per group
+  const float *x, *kv;
+  const int32_t *q_scene, *k_scene;
+  const float* w[kWeights];
+  float* out;
+  std::vector<Ranges> ranges;
+  std::vector<float> kT, vr;  // (G, H, 16 * width) per-scene (16, Kp) blocks; (G, H, width, 16)
+
+  static int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
+
+  void index() {
+    ranges.resize(G);
+    width = 0;
+    for (int64_t g = 0; g < G; ++g) {
+      Ranges& R = ranges[g];
+      for (auto* v : {&R.q0, &R.q1, &R.k0, &R.k1, &R.col}) v->assign(scenes, 0);
+      const int32_t *qs = q_scene + g * nQ, *ks = k_scene + g * nK;
+      int64_t q = 0, k = 0, col = 0;
+      for (int64_t s = 0; s < scenes; ++s) {
+        R.q0[s] = q, R.k0[s] = k, R.col[s] = col;
+        while (q < nQ && qs[q] == s) ++q;
+        while (k < nK && ks[k] == s) ++k;
+        R.q1[s] = q, R.k1[s] = k;
+        col += pad16(k - R.k0[s]);
+      }
+      width = std::max(width, col);
+    }
+    kT.assign(G * H * 16 * width, 0.f);
+    vr.assign(G * H * width * 16, 0.f);
+  }
+
+  // Phase 1: keys and values of key rows [j0, j1) of group g into their scene's blocks.
+  void keys(int64_t g, int64_t j0, int64_t j1) {
+    const int64_t T = j1 - j0;
+    std::vector<float> kp(T * D), vp(T * D);
+    const float* src = kv + (g * nK + j0) * D;
+    matmul(src, D, T, D, w[Wk], D, kp.data(), D);
+    matmul(src, D, T, D, w[Wv], D, vp.data(), D);
+    const Ranges& R = ranges[g];
+    const int32_t* ks = k_scene + g * nK;
+    for (int64_t t = 0; t < T;) {  // runs of rows of one scene: consecutive key columns
+      const int64_t s = ks[j0 + t];
+      int64_t e = t + 1;
+      while (e < T && ks[j0 + e] == s) ++e;
+      if (s >= 0 && s < scenes) {
+        const int64_t Kp = pad16(R.k1[s] - R.k0[s]), c0 = j0 + t - R.k0[s];
+        for (int64_t h = 0; h < H; ++h) {
+          float* kt = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s] + c0;
+          for (int d = 0; d < 16; ++d)
+            for (int64_t i = t; i < e; ++i) kt[d * Kp + i - t] = kp[i * D + h * 16 + d];
+          const __m512 bias = _mm512_loadu_ps(w[Bv] + h * 16);
+          float* vv = vr.data() + ((g * H + h) * width + R.col[s] + c0) * 16;
+          for (int64_t i = t; i < e; ++i)
+            _mm512_storeu_ps(vv + (i - t) * 16, _mm512_add_ps(_mm512_loadu_ps(vp.data() + i * D + h * 16), bias));
+        }
+      }
+      t = e;
+    }
+  }
+
+  // The context of rows [a, b) of scene s (all in this chunk, offset i0) into ctx (T, D).
+  template <int Rn>
+  void attend(int64_t g, int64_t s, int64_t r, const float* qs, float* ctx, std::vector<float>& sc,
+              const std::vector<float>& bias) {
+    const Ranges& R = ranges[g];
+    const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
+    for (int64_t h = 0; h < H; ++h) {
+      alignas(64) float qh[Rn * 16];
+      for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
+      const float* kt = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s];
+      const float* vv = vr.data() + ((g * H + h) * width + R.col[s]) * 16;
+      dots<Rn>(qh, kt, Kp, sc.data());
+      float m[Rn], l[Rn];
+      softmax_rows<Rn>(sc.data(), bias.data(), Kp, m, l, false);
+      __m512 o[Rn];
+      weighted_rows<Rn>(sc.data(), Kp, vv, Kc, o);
+      for (int i = 0; i < Rn; ++i) _mm512_storeu_ps(ctx + (r + i) * D + h * 16, o[i]);
+    }
+  }
+
+  // Phase 2: query rows [i0, i1) of group g, from their projection to the block's output.
+  void queries(int64_t g, int64_t i0, int64_t i1) {
+    const int64_t T = i1 - i0;
+    const float* xs = x + (g * nQ + i0) * D;
+    std::vector<float> qs(T * D), ctx(T * D, 0.f), y(T * D), hmid(T * D), sc, bias;
+    matmul(xs, D, T, D, w[Wq], D, qs.data(), D);
+    for (int64_t t = 0; t < T; ++t)
+      for (int64_t i = 0; i < D; ++i) qs[t * D + i] = (qs[t * D + i] + w[Bq][i]) * 0.25f;
+    const Ranges& R = ranges[g];
+    const int32_t* qsc = q_scene + g * nQ;
+    for (int64_t t = 0; t < T;) {  // runs of rows of one scene
+      const int64_t s = qsc[i0 + t];
+      int64_t e = t + 1;
+      while (e < T && qsc[i0 + e] == s) ++e;
+      if (s >= 0 && s < scenes && R.k1[s] > R.k0[s]) {
+        const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
+        sc.resize(kTile * Kp);
+        bias.assign(kTile * Kp, 0.f);
+        for (int i = 0; i < kTile; ++i) std::fill(bias.begin() + i * Kp + Kc, bias.begin() + (i + 1) * Kp, -3.0e38f);
+        int64_t r = t;
+        for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, r, qs.data(), ctx.data(), sc, bias);
+        switch (e - r) {
+          case 3: attend<3>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
+          case 2: attend<2>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
+          case 1: attend<1>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
+          default: break;
+        }
+      }
+      t = e;
+    }
+    matmul(ctx.data(), D, T, D, w[Wo], D, y.data(), D);
+    for (int64_t t = 0; t < T; ++t) {
+      float* row = y.data() + t * D;
+      for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[Bo][i]) + xs[t * D + i];
+      layer_norm_row(row, D, w[N1s], w[N1b], kEps, false);
+    }
+    matmul(y.data(), D, T, D, w[W1], D, hmid.data(), D);
+    for (int64_t t = 0; t < T; ++t) {
+      float* row = hmid.data() + t * D;
+      for (int64_t i = 0; i < D; ++i) row[i] += w[B1][i];
+      layer_norm_row(row, D, w[Nfs], w[Nfb], kEps, true);
+    }
+    float* o = out + (g * nQ + i0) * D;
+    matmul(hmid.data(), D, T, D, w[W2], D, o, D);
+    for (int64_t t = 0; t < T; ++t) {
+      float* row = o + t * D;
+      for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[B2][i]) + y[t * D + i];
+      layer_norm_row(row, D, w[N2s], w[N2b], kEps, false);
+    }
+  }
+};
+
+}  // namespace
+
+static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
+                             ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene, ffi::RemainingArgs weights,
+                             int64_t scenes, ffi::ResultBuffer<ffi::F32> out) {
+  const auto dx = x.dimensions(), dk = kv.dimensions();
+  if (dx.size() != 3 || dk.size() != 3 || dx[0] != dk[0] || dx[2] != dk[2] || dx[2] % 16)
+    return ffi::Error::InvalidArgument("attention block: x (G, nQ, D) and kv (G, nK, D) with D a multiple of 16");
+  if (weights.size() != kWeights) return ffi::Error::InvalidArgument("attention block: 17 weight arrays expected");
+  Block b;
+  b.G = dx[0], b.nQ = dx[1], b.nK = dk[1], b.D = dx[2], b.H = dx[2] / 16, b.scenes = scenes;
+  b.x = x.typed_data(), b.kv = kv.typed_data(), b.out = out->typed_data();
+  b.q_scene = q_scene.typed_data(), b.k_scene = k_scene.typed_data();
+  for (int i = 0; i < kWeights; ++i) {
+    auto a = weights.get<ffi::Buffer<ffi::F32>>(i);
+    if (a.has_error()) return a.error();
+    b.w[i] = a->typed_data();
+  }
+  b.index();
+  const int64_t kchunks = (b.nK + kKeyChunk - 1) / kKeyChunk, qchunks = (b.nQ + kQueryChunk - 1) / kQueryChunk;
+  const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
+  Team::run(2, totals, [&b, kchunks, qchunks](int phase, int64_t c) {
+    if (phase == 0) {
+      const int64_t g = c / kchunks, j0 = c % kchunks * kKeyChunk;
+      b.keys(g, j0, std::min(b.nK, j0 + kKeyChunk));
+    } else {
+      const int64_t g = c / qchunks, i0 = c % qchunks * kQueryChunk;
+      b.queries(g, i0, std::min(b.nQ, i0 + kQueryChunk));
+    }
+  });
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptBlockInfer, BlockInfer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .RemainingArgs()
+                                  .Attr<int64_t>("scenes")
+                                  .Ret<ffi::Buffer<ffi::F32>>());

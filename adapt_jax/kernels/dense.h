@@ -1,0 +1,202 @@
+// Row-wise pieces of the fused inference kernels (block.cc): dense products of a few rows
+// in AVX-512 register tiles, the LayerNorm of one row (the formulas of layer_norm.cc), and
+// `Team`, which shares a call's chunks of work with the process's helper threads.
+#pragma once
+
+#include <sched.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <thread>
+
+#include <immintrin.h>
+
+namespace adapt {
+
+// y[r, c0 : c0 + 16 NV] = x[r, :I] @ w[:I, c0 : c0 + 16 NV] for r < R; w (I, O) row-major,
+// the sum over i in order, one FMA per term.
+template <int R, int NV>
+inline void mm_tile(const float* __restrict x, int64_t ldx, int64_t I, const float* __restrict w, int64_t O,
+                    int64_t c0, float* __restrict y, int64_t ldy) {
+  __m512 acc[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t i = 0; i < I; ++i) {
+    __m512 wv[NV];
+    for (int v = 0; v < NV; ++v) wv[v] = _mm512_loadu_ps(w + i * O + c0 + 16 * v);
+    for (int r = 0; r < R; ++r) {
+      const __m512 a = _mm512_set1_ps(x[r * ldx + i]);
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(a, wv[v], acc[r][v]);
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) _mm512_storeu_ps(y + r * ldy + c0 + 16 * v, acc[r][v]);
+}
+
+template <int NV>
+inline void mm_cols(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, int64_t c0,
+                    float* y, int64_t ldy) {
+  int64_t r = 0;
+  for (; r + 6 <= T; r += 6) mm_tile<6, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy);
+  switch (T - r) {
+    case 5: mm_tile<5, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
+    case 4: mm_tile<4, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
+    case 3: mm_tile<3, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
+    case 2: mm_tile<2, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
+    case 1: mm_tile<1, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
+    default: break;
+  }
+}
+
+// y (T, O) = x (T, I) @ w (I, O), O a multiple of 16: per block of 64 columns (its rows of
+// w stay in L1), the rows in tiles of 6.
+inline void matmul(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, float* y,
+                   int64_t ldy) {
+  int64_t c = 0;
+  for (; c + 64 <= O; c += 64) mm_cols<4>(x, ldx, T, I, w, O, c, y, ldy);
+  switch ((O - c) / 16) {
+    case 3: mm_cols<3>(x, ldx, T, I, w, O, c, y, ldy); break;
+    case 2: mm_cols<2>(x, ldx, T, I, w, O, c, y, ldy); break;
+    case 1: mm_cols<1>(x, ldx, T, I, w, O, c, y, ldy); break;
+    default: break;
+  }
+}
+
+// LayerNorm of one row in place, as layer_norm.cc's forward: (x - mean) * (rstd * g) + b,
+// rstd = 1 / sqrt(E[(x - mean)^2] + eps); then max(., 0) when relu.
+inline void layer_norm_row(float* x, int64_t D, const float* g, const float* b, float eps, bool relu) {
+  float sum = 0.f;
+#pragma omp simd reduction(+ : sum)
+  for (int64_t i = 0; i < D; ++i) sum += x[i];
+  const float mean = sum / D;
+  float sq = 0.f;
+#pragma omp simd reduction(+ : sq)
+  for (int64_t i = 0; i < D; ++i) {
+    const float c = x[i] - mean;
+    sq += c * c;
+  }
+  const float rstd = 1.f / std::sqrt(sq / D + eps);
+  for (int64_t i = 0; i < D; ++i) x[i] = (x[i] - mean) * (rstd * g[i]) + b[i];
+  if (relu)
+    for (int64_t i = 0; i < D; ++i) x[i] = std::max(x[i], 0.f);
+}
+
+// Phases of chunks: every chunk of phase p may start once all of phase p - 1 are done. The
+// calling thread and the helper threads claim chunks from shared counters, so a call never
+// waits for a helper that has not started: one that comes late finds nothing left. The
+// state is shared with the helpers (they may look at it after the call has returned).
+class Team {
+ public:
+  static constexpr int kMaxPhases = 4;
+
+  Team(int phases, const int64_t* totals, std::function<void(int, int64_t)> work)
+      : phases_(phases), work_(std::move(work)) {
+    for (int p = 0; p < phases_; ++p) total_[p] = totals[p], next_[p] = 0, done_[p] = 0;
+  }
+
+  // Runs every chunk on the caller and the process's helper threads; returns when all are done.
+  static void run(int phases, const int64_t* totals, std::function<void(int, int64_t)> work);
+
+  void claim() {
+    for (int p = 0; p < phases_; ++p) {
+      for (;;) {
+        const int64_t c = next_[p].fetch_add(1, std::memory_order_relaxed);
+        if (c >= total_[p]) break;
+        if (p > 0)
+          while (done_[p - 1].load(std::memory_order_acquire) < total_[p - 1]) _mm_pause();
+        work_(p, c);
+        done_[p].fetch_add(1, std::memory_order_release);
+      }
+    }
+  }
+
+  void wait() const {
+    for (int p = 0; p < phases_; ++p)
+      while (done_[p].load(std::memory_order_acquire) < total_[p]) _mm_pause();
+  }
+
+ private:
+  int phases_;
+  std::function<void(int, int64_t)> work_;
+  int64_t total_[kMaxPhases];
+  std::atomic<int64_t> next_[kMaxPhases], done_[kMaxPhases];
+};
+
+// The process's helper threads, one per CPU of its affinity mask beyond the first, started
+// on first use and never stopped (XLA's intra-op pool, reached through the FFI, ran the
+// tasks given to it inline or after the call). Each spins for kSpin after its last team,
+// then sleeps until the next.
+class Helpers {
+ public:
+  static Helpers& get() {
+    static Helpers* helpers = new Helpers();  // never destroyed: its threads outlive main
+    return *helpers;
+  }
+
+  void offer(const std::shared_ptr<Team>& team) {
+    if (threads_ == 0) return;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      team_ = team;
+      ++epoch_;
+    }
+    if (sleeping_.load(std::memory_order_acquire) > 0) cv_.notify_all();
+  }
+
+ private:
+  static constexpr auto kSpin = std::chrono::microseconds(200);
+
+  Helpers() {
+    cpu_set_t set;
+    const int cpus = sched_getaffinity(0, sizeof(set), &set) == 0 ? CPU_COUNT(&set) : 1;
+    threads_ = std::max(0, cpus - 1);
+    for (int i = 0; i < threads_; ++i) std::thread([this] { loop(); }).detach();
+  }
+
+  void loop() {
+    uint64_t seen = 0;
+    for (;;) {
+      std::shared_ptr<Team> team;
+      const auto idle = std::chrono::steady_clock::now();
+      while (epoch_.load(std::memory_order_acquire) == seen) {
+        if (std::chrono::steady_clock::now() - idle < kSpin) {
+          _mm_pause();
+          continue;
+        }
+        std::unique_lock<std::mutex> lock(mu_);
+        sleeping_.fetch_add(1, std::memory_order_acq_rel);
+        cv_.wait(lock, [&] { return epoch_.load(std::memory_order_acquire) != seen; });
+        sleeping_.fetch_sub(1, std::memory_order_acq_rel);
+      }
+      {
+        std::lock_guard<std::mutex> lock(mu_);
+        seen = epoch_.load(std::memory_order_acquire);
+        team = team_;
+      }
+      if (team) team->claim();
+    }
+  }
+
+  int threads_ = 0;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::shared_ptr<Team> team_;
+  std::atomic<uint64_t> epoch_{0};
+  std::atomic<int> sleeping_{0};
+};
+
+inline void Team::run(int phases, const int64_t* totals, std::function<void(int, int64_t)> work) {
+  auto team = std::make_shared<Team>(phases, totals, std::move(work));
+  Helpers::get().offer(team);
+  team->claim();
+  team->wait();
+}
+
+}  // namespace adapt
