@@ -275,6 +275,19 @@ ragged_attention_core.defvjp(_ragged_forward, _ragged_backward)
 
 # --------------------------------------------------------------------------- fused inference
 
+
+def call_threads() -> int:
+    """The threads one fused call may use (its own and helper threads): this process's CPUs
+    divided among the devices that run the computation at once (the manual axes of an
+    enclosing `jax.shard_map`); a helper on a core that another device's work holds slowed
+    batch-64 prediction on 2 devices by 20 %. The helper pool's size is the CPU count, or
+    $ADAPT_KERNEL_THREADS."""
+    mesh = jax.sharding.get_abstract_mesh()
+    devices = 1
+    if not mesh.empty:
+        devices = int(np.prod([mesh.shape[a] for a in mesh.manual_axes], dtype=np.int64))
+    return max(1, len(os.sched_getaffinity(0)) // max(devices, 1))
+
 BLOCK_WEIGHTS = ("multiheadattention/query/kernel", "multiheadattention/query/bias", "multiheadattention/key/kernel",
                  "multiheadattention/value/kernel", "multiheadattention/value/bias",
                  "multiheadattention/last_projection/kernel", "multiheadattention/last_projection/bias",
@@ -297,7 +310,7 @@ def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_s
         return node
 
     return _ffi_call("AdaptBlockInfer", jax.ShapeDtypeStruct(x.shape, x.dtype), x, kv, q_scene, k_scene,
-                     *(get(p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes))
+                     *(get(p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes), threads=np.int64(call_threads()))
 
 
 def polyline_subgraph(params, x: jax.Array, seg: jax.Array, polylines: int, hidden: int,
@@ -319,4 +332,5 @@ def polyline_subgraph(params, x: jax.Array, seg: jax.Array, polylines: int, hidd
         weights += [own, pooled, layer["layer1"]["bias"], layer["norm"]["scale"], layer["norm"]["bias"],
                     layer["layer2"]["kernel"], layer["layer2"]["bias"]]
     out = jax.ShapeDtypeStruct((x.shape[0], polylines, hidden), x.dtype)
-    return _ffi_call("AdaptSubgraphInfer", out, x, seg, *weights, polylines=np.int64(polylines))
+    return _ffi_call("AdaptSubgraphInfer", out, x, seg, *weights, polylines=np.int64(polylines),
+                     threads=np.int64(call_threads()))

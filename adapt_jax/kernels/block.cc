@@ -172,7 +172,7 @@ struct Block {
 
 static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
                              ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene, ffi::RemainingArgs weights,
-                             int64_t scenes, ffi::ResultBuffer<ffi::F32> out) {
+                             int64_t scenes, int64_t threads, ffi::ResultBuffer<ffi::F32> out) {
   const auto dx = x.dimensions(), dk = kv.dimensions();
   if (dx.size() != 3 || dk.size() != 3 || dx[0] != dk[0] || dx[2] != dk[2] || dx[2] % 16)
     return ffi::Error::InvalidArgument("attention block: x (G, nQ, D) and kv (G, nK, D) with D a multiple of 16");
@@ -189,7 +189,7 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   b.index();
   const int64_t kchunks = (b.nK + kKeyChunk - 1) / kKeyChunk, qchunks = (b.nQ + kQueryChunk - 1) / kQueryChunk;
   const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
-  Team::run(2, totals, [&b, kchunks, qchunks](int phase, int64_t c) {
+  Team::run(threads, 2, totals, [&b, kchunks, qchunks](int phase, int64_t c) {
     if (phase == 0) {
       const int64_t g = c / kchunks, j0 = c % kchunks * kKeyChunk;
       b.keys(g, j0, std::min(b.nK, j0 + kKeyChunk));
@@ -209,4 +209,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptBlockInfer, BlockInfer,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .RemainingArgs()
                                   .Attr<int64_t>("scenes")
+                                  .Attr<int64_t>("threads")
                                   .Ret<ffi::Buffer<ffi::F32>>());

@@ -11,6 +11,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <cstdlib>
 #include <functional>
 #include <memory>
 #include <mutex>
@@ -101,8 +102,9 @@ class Team {
     for (int p = 0; p < phases_; ++p) total_[p] = totals[p], next_[p] = 0, done_[p] = 0;
   }
 
-  // Runs every chunk on the caller and the process's helper threads; returns when all are done.
-  static void run(int phases, const int64_t* totals, std::function<void(int, int64_t)> work);
+  // Runs every chunk on the caller and, when threads > 1, the process's helper threads;
+  // returns when all are done.
+  static void run(int64_t threads, int phases, const int64_t* totals, std::function<void(int, int64_t)> work);
 
   void claim() {
     for (int p = 0; p < phases_; ++p) {
@@ -129,7 +131,8 @@ class Team {
   std::atomic<int64_t> next_[kMaxPhases], done_[kMaxPhases];
 };
 
-// The process's helper threads, one per CPU of its affinity mask beyond the first, started
+// The process's helper threads, one per CPU of its affinity mask beyond the first (or
+// $ADAPT_KERNEL_THREADS - 1: the threads a call may use, its own included), started
 // on first use and never stopped (XLA's intra-op pool, reached through the FFI, ran the
 // tasks given to it inline or after the call). Each spins for kSpin after its last team,
 // then sleeps until the next.
@@ -155,7 +158,8 @@ class Helpers {
 
   Helpers() {
     cpu_set_t set;
-    const int cpus = sched_getaffinity(0, sizeof(set), &set) == 0 ? CPU_COUNT(&set) : 1;
+    int cpus = sched_getaffinity(0, sizeof(set), &set) == 0 ? CPU_COUNT(&set) : 1;
+    if (const char* env = std::getenv("ADAPT_KERNEL_THREADS")) cpus = std::max(1, std::atoi(env));
     threads_ = std::max(0, cpus - 1);
     for (int i = 0; i < threads_; ++i) std::thread([this] { loop(); }).detach();
   }
@@ -192,9 +196,9 @@ class Helpers {
   std::atomic<int> sleeping_{0};
 };
 
-inline void Team::run(int phases, const int64_t* totals, std::function<void(int, int64_t)> work) {
+inline void Team::run(int64_t threads, int phases, const int64_t* totals, std::function<void(int, int64_t)> work) {
   auto team = std::make_shared<Team>(phases, totals, std::move(work));
-  Helpers::get().offer(team);
+  if (threads > 1) Helpers::get().offer(team);
   team->claim();
   team->wait();
 }

@@ -89,7 +89,7 @@ struct Subgraph {
 }  // namespace
 
 static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> seg, ffi::RemainingArgs weights,
-                                int64_t polylines, ffi::ResultBuffer<ffi::F32> out) {
+                                int64_t polylines, int64_t threads, ffi::ResultBuffer<ffi::F32> out) {
   const auto dx = x.dimensions(), dout = out->dimensions();
   if (dx.size() != 3 || dout.size() != 3 || dout[0] != dx[0] || dout[1] != polylines || dout[2] % 32)
     return ffi::Error::InvalidArgument("subgraph: x (G, n, F), out (G, polylines, D) with D a multiple of 32");
@@ -129,7 +129,7 @@ static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> s
     if (p0 < s.S || r > r0) chunks.push_back({g, p0, s.S, r0, r});
   }
   const int64_t total = static_cast<int64_t>(chunks.size());
-  Team::run(1, &total, [&s, &chunks](int, int64_t c) {
+  Team::run(threads, 1, &total, [&s, &chunks](int, int64_t c) {
     const Chunk& k = chunks[c];
     s.chunk(k.g, k.p0, k.p1, k.r0, k.r1);
   });
@@ -142,4 +142,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptSubgraphInfer, SubgraphInfer,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .RemainingArgs()
                                   .Attr<int64_t>("polylines")
+                                  .Attr<int64_t>("threads")
                                   .Ret<ffi::Buffer<ffi::F32>>());
