@@ -313,24 +313,20 @@ def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_s
                      *(get(p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes), threads=np.int64(call_threads()))
 
 
-def polyline_subgraph(params, x: jax.Array, seg: jax.Array, polylines: int, hidden: int,
+def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,
                       columns: Optional[tuple[int, int]] = None) -> jax.Array:
-    """The forward pass of `adapt_jax.model.subgraph.PolylineSubgraph` on packed vectors in
-    one C++ call shared with the helper threads: params its parameters (layers_0 ...), x
-    (G, n, F) the real vectors (the columns [start, stop) of the vector width when `columns`
-    is given, else all), seg (G, n) int32 their polyline in the group (ascending; ids >=
-    `polylines` are unused slots) -> (G, polylines, hidden), 0 for polylines without
-    vectors. Not differentiable by itself."""
-    weights = []
+    """The forward pass of `adapt_jax.model.subgraph.PolylineSubgraph` in one C++ call shared
+    with the helper threads: params its parameters (layers_0 ...), vectors (G, S, V, F) and
+    mask (G, S, V) the padded polylines of G groups (the call gathers the real vectors), the
+    first layer reading only the columns [start, stop) of F when `columns` is given -> (G, S,
+    hidden), 0 for polylines without vectors. Not differentiable by itself."""
+    G, S, V, F = vectors.shape
+    lo, hi = columns or (0, F)
+    weights = []  # whole kernels: the call reads their row blocks in place (no slices to wait for)
     for i in range(len(params)):
         layer = params[f"layers_{i}"]
-        w1 = layer["layer1"]["kernel"]
-        if i == 0:
-            own, pooled = (w1 if columns is None else w1[columns[0]:columns[1]]), w1
-        else:
-            own, pooled = w1[:hidden // 2], w1[hidden // 2:]
-        weights += [own, pooled, layer["layer1"]["bias"], layer["norm"]["scale"], layer["norm"]["bias"],
+        weights += [layer["layer1"]["kernel"], layer["layer1"]["bias"], layer["norm"]["scale"], layer["norm"]["bias"],
                     layer["layer2"]["kernel"], layer["layer2"]["bias"]]
-    out = jax.ShapeDtypeStruct((x.shape[0], polylines, hidden), x.dtype)
-    return _ffi_call("AdaptSubgraphInfer", out, x, seg, *weights, polylines=np.int64(polylines),
-                     threads=np.int64(call_threads()))
+    out = jax.ShapeDtypeStruct((G, S, hidden), vectors.dtype)
+    return _ffi_call("AdaptSubgraphInfer", out, vectors.reshape(G, S * V, F), mask.reshape(G, S * V), *weights,
+                     vectors=np.int64(V), lo=np.int64(lo), hi=np.int64(hi), threads=np.int64(call_threads()))

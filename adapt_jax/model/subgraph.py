@@ -160,9 +160,10 @@ def _pack_vectors(vectors, mask, G: int, n: int, columns):
 def _fused_subgraph(static, params, vectors, mask):
     from adapt_jax import kernels
 
-    hidden, _, G, n, columns = static
-    x, seg, S = _pack_vectors(vectors, mask, G, n, columns)
-    out = kernels.polyline_subgraph(params, x, seg, S, hidden, columns)  # (G, S, hidden)
+    hidden, _, G, _, columns = static
+    *_, V, F = vectors.shape
+    out = kernels.polyline_subgraph(params, vectors.reshape(G, -1, V, F), mask.reshape(G, -1, V), hidden,
+                                    columns)  # (G, S, hidden)
     return out.reshape(*vectors.shape[:-2], hidden)
 
 
