@@ -1,6 +1,6 @@
 """The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
-LayerNorm, the attention core with its hashed dropout, the fused inference attention block
-and polyline subgraph, and the whole model, values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
+LayerNorm, the attention core with its hashed dropout, the fused inference attention block,
+polyline subgraph and trajectory decoder, and the whole model, values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
 rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
 gradients 1e-4 of the largest, as the torch parity tests."""
 from __future__ import annotations
@@ -265,6 +265,34 @@ def test_fused_subgraph_matches_the_packed_subgraph(hidden, columns):
     _close(grads, grads0)
     empty = ~np.asarray(mask).any(-1)
     assert empty.any() and float(jnp.abs(out[empty]).max()) == 0.0
+
+
+@pytest.mark.parametrize("head, hidden", [("adaptive", 128), ("static", 128), ("adaptive", 32)])
+def test_fused_decoder_matches_the_flax_decoder(head, hidden):
+    # 2 groups of 7 packed agent rows (off the kernel's 4-agent chunks), 6 modes, 30 steps
+    from adapt_jax.model.decoder import TrajectoryDecoder
+
+    rng = np.random.default_rng(8)
+    agents = jnp.asarray(rng.standard_normal((2, 7, hidden)), jnp.float32)
+    meta = jnp.asarray(rng.standard_normal((2, 7, 5)), jnp.float32)
+    fused, plain = (TrajectoryDecoder(head, 6, 30, True, True, kernels=True, fused=f) for f in (True, False))
+    params = plain.init(jax.random.PRNGKey(2), agents, meta)["params"]
+    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
+    gs = [jnp.asarray(rng.standard_normal(s), jnp.float32) for s in ((2, 7, 6, 30, 2), (2, 7, 6), (2, 7, 6, 2))]
+
+    def value_and_grads(module):
+        def loss(params, agents, meta):
+            out = module.apply({"params": params}, agents, meta, True)
+            return sum((o * g).sum() for o, g in zip(out, gs)), out
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, agents, meta)
+
+    (_, out), grads = value_and_grads(fused)
+    (_, out0), grads0 = value_and_grads(plain)
+    for o, o0 in zip(out, out0):
+        assert float(jnp.abs(o0).max()) > 0.1
+        _close(o, o0)
+    _close(grads, grads0)
 
 
 def test_loading_the_kernels_keeps_subnormal_floats():

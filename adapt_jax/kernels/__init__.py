@@ -8,12 +8,16 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
   in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities, and
   only over the keys and queries of each scene that the mask lets meet;
 - `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
-  AVX-512 register blocks (XLA runs that transposed product at about half its rate).
+  AVX-512 register blocks (XLA runs that transposed product at about half its rate);
+- inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block` and
+  `trajectory_decoder`, each module's whole forward pass in one call that splits its rows
+  into chunks and shares them with helper threads (dense.h) when a CPU is free for them
+  (`call_threads`); the model differentiates them through its own flax path.
 
 They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
-and make the full-size batch-64 train step about 2× faster on this project's 2-core CPU
-(benchmark/NOTES.md). The sources are compiled with g++ on first use into a cache folder
-(`$ADAPT_KERNEL_CACHE`, default `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed
+and make the full-size batch-64 train step about 2× faster and one scene's prediction about
+SPEEDUP× faster on this project's 2-core CPU (benchmark/NOTES.md). The sources are compiled
+with g++ on first use into a cache folder (`$ADAPT_KERNEL_CACHE`, default `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed
 by a hash of the sources, the flags and the jaxlib version, and written atomically.
 `status()` says why they cannot be used (no x86-64 Linux with AVX-512, no compiler, a failed
 build). Each device runs its own calls: a sharded train step uses `jax.shard_map`
@@ -48,7 +52,8 @@ SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnR
                                  "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",)),
            "block.cc": ((), ("AdaptBlockInfer",)),
-           "subgraph.cc": ((), ("AdaptSubgraphInfer",))}
+           "subgraph.cc": ((), ("AdaptSubgraphInfer",)),
+           "decoder.cc": ((), ("AdaptDecoderInfer",))}
 
 
 def _cache_dir() -> Path:
@@ -279,14 +284,15 @@ ragged_attention_core.defvjp(_ragged_forward, _ragged_backward)
 def call_threads() -> int:
     """The threads one fused call may use (its own and helper threads): this process's CPUs
     divided among the devices that run the computation at once (the manual axes of an
-    enclosing `jax.shard_map`); a helper on a core that another device's work holds slowed
-    batch-64 prediction on 2 devices by 20 %. The helper pool's size is the CPU count, or
-    $ADAPT_KERNEL_THREADS."""
+    enclosing `jax.shard_map`): a helper on a core that another device's work holds made
+    batch-64 prediction on 2 devices 18 % slower (234 vs 198 ms). The helper pool has a
+    thread per CPU beyond the first, or $ADAPT_KERNEL_THREADS - 1."""
     mesh = jax.sharding.get_abstract_mesh()
     devices = 1
     if not mesh.empty:
         devices = int(np.prod([mesh.shape[a] for a in mesh.manual_axes], dtype=np.int64))
     return max(1, len(os.sched_getaffinity(0)) // max(devices, 1))
+
 
 BLOCK_WEIGHTS = ("multiheadattention/query/kernel", "multiheadattention/query/bias", "multiheadattention/key/kernel",
                  "multiheadattention/value/kernel", "multiheadattention/value/bias",
@@ -299,7 +305,7 @@ BLOCK_WEIGHTS = ("multiheadattention/query/kernel", "multiheadattention/query/bi
 def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_scene: jax.Array,
                     scenes: int) -> jax.Array:
     """The forward pass of `adapt_jax.model.attention.AttentionBlock` on packed rows without
-    dropout, in one C++ call that shares its chunks with idle threads of XLA's pool: params
+    dropout, in one C++ call that shares its chunks with the helper threads: params
     the block's parameters (`BLOCK_WEIGHTS`), x (G, nQ, D) the query rows, kv (G, nK, D) the
     key rows, q_scene (G, nQ) and k_scene (G, nK) int32 their scenes in the group (ascending;
     ids >= `scenes` are unused rows) -> (G, nQ, D). Not differentiable by itself."""
@@ -330,3 +336,28 @@ def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,
     out = jax.ShapeDtypeStruct((G, S, hidden), vectors.dtype)
     return _ffi_call("AdaptSubgraphInfer", out, vectors.reshape(G, S * V, F), mask.reshape(G, S * V), *weights,
                      vectors=np.int64(V), lo=np.int64(lo), hi=np.int64(hi), threads=np.int64(call_threads()))
+
+
+def _mlp_weights(p) -> list:
+    return [p["layer1"]["kernel"], p["layer1"]["bias"], p["norm"]["scale"], p["norm"]["bias"],
+            p["layer2"]["kernel"], p["layer2"]["bias"]]
+
+
+def trajectory_decoder(params, agents: jax.Array, meta: jax.Array, modes: int, steps: int):
+    """The forward pass of `adapt_jax.model.decoder.TrajectoryDecoder` (with refinement) in
+    one C++ call shared with the helper threads: params its parameters, agents (G, n, D) and
+    meta (G, n, 5) packed agent rows -> trajectories (G, n, K, T, 2), logits (G, n, K),
+    endpoints (G, n, K, 2). Not differentiable by itself."""
+    head = params["endpoint_predictor"]
+    if "weight_layer1" in head:  # the adaptive head
+        weights = _mlp_weights(head["mlp"]) + [head[k][n] for k in ("weight_layer1", "bias1", "weight_layer2", "bias2")
+                                               for n in ("kernel", "bias")] + [head["norm1"]["scale"], head["norm1"]["bias"]]
+    else:
+        weights = _mlp_weights(head)
+    for name in ("endpoint_refiner", "get_trajectory", "get_prob"):
+        weights += _mlp_weights(params[name])
+    G, n, _ = agents.shape
+    out = (jax.ShapeDtypeStruct((G, n, modes, steps, 2), agents.dtype), jax.ShapeDtypeStruct((G, n, modes), agents.dtype),
+           jax.ShapeDtypeStruct((G, n, modes, 2), agents.dtype))
+    return _ffi_call("AdaptDecoderInfer", out, agents, meta, *weights, modes=np.int64(modes), steps=np.int64(steps),
+                     threads=np.int64(call_threads()))

@@ -70,6 +70,59 @@ inline void matmul(const float* x, int64_t ldx, int64_t T, int64_t I, const floa
   }
 }
 
+// mm_tile whose last vector holds only the columns in `last` (O not a multiple of 16).
+template <int R, int NV>
+inline void mm_tile_tail(const float* __restrict x, int64_t ldx, int64_t I, const float* __restrict w, int64_t O,
+                         int64_t c0, __mmask16 last, float* __restrict y, int64_t ldy) {
+  __m512 acc[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t i = 0; i < I; ++i) {
+    __m512 wv[NV];
+    for (int v = 0; v < NV; ++v)
+      wv[v] = _mm512_maskz_loadu_ps(v == NV - 1 ? last : static_cast<__mmask16>(0xFFFF), w + i * O + c0 + 16 * v);
+    for (int r = 0; r < R; ++r) {
+      const __m512 a = _mm512_set1_ps(x[r * ldx + i]);
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(a, wv[v], acc[r][v]);
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v)
+      _mm512_mask_storeu_ps(y + r * ldy + c0 + 16 * v, v == NV - 1 ? last : static_cast<__mmask16>(0xFFFF), acc[r][v]);
+}
+
+template <int NV>
+inline void mm_cols_tail(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, int64_t c0,
+                         __mmask16 last, float* y, int64_t ldy) {
+  int64_t r = 0;
+  for (; r + 6 <= T; r += 6) mm_tile_tail<6, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy);
+  switch (T - r) {
+    case 5: mm_tile_tail<5, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
+    case 4: mm_tile_tail<4, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
+    case 3: mm_tile_tail<3, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
+    case 2: mm_tile_tail<2, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
+    case 1: mm_tile_tail<1, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
+    default: break;
+  }
+}
+
+// `matmul` for any O: the last block of columns masked.
+inline void matmul_any(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, float* y,
+                       int64_t ldy) {
+  const int64_t full = O / 64 * 64;
+  for (int64_t c = 0; c < full; c += 64) mm_cols<4>(x, ldx, T, I, w, O, c, y, ldy);
+  const int64_t rest = O - full;
+  if (rest == 0) return;
+  const int nv = static_cast<int>((rest + 15) / 16);
+  const __mmask16 last = static_cast<__mmask16>((1u << (rest - 16 * (nv - 1))) - 1u);
+  switch (nv) {
+    case 4: mm_cols_tail<4>(x, ldx, T, I, w, O, full, last, y, ldy); break;
+    case 3: mm_cols_tail<3>(x, ldx, T, I, w, O, full, last, y, ldy); break;
+    case 2: mm_cols_tail<2>(x, ldx, T, I, w, O, full, last, y, ldy); break;
+    default: mm_cols_tail<1>(x, ldx, T, I, w, O, full, last, y, ldy); break;
+  }
+}
+
 // LayerNorm of one row in place, as layer_norm.cc's forward: (x - mean) * (rstd * g) + b,
 // rstd = 1 / sqrt(E[(x - mean)^2] + eps); then max(., 0) when relu.
 inline void layer_norm_row(float* x, int64_t D, const float* g, const float* b, float eps, bool relu) {

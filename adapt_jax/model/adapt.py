@@ -186,7 +186,7 @@ class ADAPT(nn.Module):
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)
             agents, _ = self.interaction_module(agents, lanes, agent_rows, lane_rows, deterministic)
             meta, _ = pack_rows(batch.meta, batch.agent_mask, *pack.agent_rows)
-            out = self.trajectory_decoder(agents, meta)
+            out = self.trajectory_decoder(agents, meta, deterministic)
             return ModelOutput(*(unpack_rows(o, batch.agent_mask) for o in out))
         agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask,
                                             deterministic)

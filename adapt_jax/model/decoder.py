@@ -9,6 +9,8 @@ endpoint head learns only from the terms on the final point.
 """
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -24,12 +26,18 @@ class TrajectoryDecoder(nn.Module):
     stop_gradient: bool = True
     refinement: bool = True
     kernels: bool = False  # LayerNorms and weight gradients in C++ (model.cpu_kernels)
+    fused: bool = True  # with `kernels`, inference in one C++ call
 
     @nn.compact
-    def __call__(self, agent_features: jax.Array, meta: jax.Array):
+    def __call__(self, agent_features: jax.Array, meta: jax.Array, inference: bool = False):
         """agent_features (..., A, D), meta (..., A, 5) ->
-        trajectories (..., A, K, T, 2), logits (..., A, K), raw endpoints (..., A, K, 2)."""
+        trajectories (..., A, K, T, 2), logits (..., A, K), raw endpoints (..., A, K, 2).
+        `inference` with `kernels` on packed rows (G, n, D): the forward pass in one C++ call
+        (`kernels.trajectory_decoder`)."""
         K, T = self.num_modes, self.num_future
+        if (inference and self.kernels and self.fused and self.refinement and agent_features.ndim == 3
+                and 2 * K <= 64 and T >= 2 and not self.is_initializing()):
+            return _fused_decoder((self.head, K, T, self.stop_gradient), self.variables["params"], agent_features, meta)
         sg = jax.lax.stop_gradient if self.stop_gradient else (lambda x: x)
         f = jnp.concatenate([agent_features, meta], axis=-1)  # (..., A, 133)
         if self.head == "static":
@@ -50,3 +58,26 @@ class TrajectoryDecoder(nn.Module):
         logits = MLP(1, residual=True, kernels=self.kernels, name="get_prob")(g)[..., 0]
         trajectories = jnp.concatenate([body, refined[..., None, :]], axis=-2)
         return trajectories, logits, endpoints
+
+
+# Inference (model.cpu_kernels): the forward pass in one C++ call, differentiated through the
+# module's own path.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_decoder(static, params, agents, meta):
+    from adapt_jax import kernels
+
+    return kernels.trajectory_decoder(params, agents, meta, static[1], static[2])
+
+
+def _fused_decoder_fwd(static, params, agents, meta):
+    return _fused_decoder(static, params, agents, meta), (params, agents, meta)
+
+
+def _fused_decoder_bwd(static, res, g):
+    head, K, T, stop_gradient = static
+    module = TrajectoryDecoder(head, K, T, stop_gradient, True, kernels=True, fused=False, parent=None)
+    _, vjp = jax.vjp(lambda p, a, m: module.apply({"params": p}, a, m), *res)
+    return vjp(g)
+
+
+_fused_decoder.defvjp(_fused_decoder_fwd, _fused_decoder_bwd)

@@ -107,7 +107,7 @@ class PolylineSubgraph(nn.Module):
         reads just those (model.input_columns). `inference` with `kernels` and a pack: the
         forward pass in one C++ call (`kernels.polyline_subgraph`)."""
         if (pack is not None and inference and self.kernels and self.fused and not self.is_initializing()
-                and self.hidden % 32 == 0):
+                and self.hidden % 32 == 0 and vectors.shape[-1] % 16 == 0):
             return _fused_subgraph((self.hidden, self.depth, *pack, columns), self.variables["params"], vectors, mask)
         if pack is not None:
             return self._packed(vectors, mask, *pack, columns)

@@ -1,0 +1,201 @@
+// The forward pass of adapt_jax/model/decoder.py (model.cpu_kernels, inference) on packed
+// agent rows, in one call whose chunks of agents the process's helper threads share
+// (dense.h). With f = [agent feature, meta] (F = D + 5) per agent and e_k its K endpoints:
+//   adaptive head: w = MLP_res(f); W1, b1, W2, b2 = linear maps of w;
+//                  e = W2 relu(LN(W1 f + b1)) + b2       static head: e = MLP_res(f)
+//   refiner:       e'_k = e_k + MLP_res([f, e_k]),
+//   trajectory:    MLP_res([f, e'_k]) as T - 1 points, then e'_k; logit: MLP_res([f, e'_k]),
+// where MLP_res(x) = W_b [relu(LN(W_a x + b_a)), x] + b_b, and the f rows of each product with
+// [f, e_k] are taken once per agent, as the flax code does.
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include <immintrin.h>
+
+#include "xla/ffi/api/ffi.h"
+#include "dense.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using namespace adapt;
+
+constexpr int64_t kAgents = 4;  // agents per chunk
+constexpr float kEps = 1e-5f;
+
+// A residual MLP: a (in, M), norm, b (M + in, out).
+struct Mlp {
+  const float *a, *ba, *s, *sb, *b, *bb;
+  int64_t in, M, out;
+};
+
+struct Decoder {
+  int64_t G, n, D, F, K, T;  // agents (G, n, D), meta (G, n, 5); F = D + 5
+  bool adaptive;
+  const float *agents, *meta;
+  Mlp head_mlp, refiner, trajectory, prob;  // head_mlp: the adaptive head's w, or the static head
+  const float *w1, *bw1, *wb1, *bb1, *w2, *bw2, *wb2, *bb2, *n1s, *n1b;  // the adaptive head's maps
+  float *traj, *logits, *endpoints;
+
+  // y (rows, m.out) = MLP_res(x (rows, m.in)).
+  static void mlp(const Mlp& m, const float* x, int64_t rows, float* y) {
+    std::vector<float> h(rows * m.M), z(rows * m.out);
+    matmul_any(x, m.in, rows, m.in, m.a, m.M, h.data(), m.M);
+    for (int64_t r = 0; r < rows; ++r) {
+      float* row = h.data() + r * m.M;
+      for (int64_t i = 0; i < m.M; ++i) row[i] += m.ba[i];
+      layer_norm_row(row, m.M, m.s, m.sb, kEps, true);
+    }
+    matmul_any(h.data(), m.M, rows, m.M, m.b, m.out, y, m.out);
+    matmul_any(x, m.in, rows, m.in, m.b + m.M * m.out, m.out, z.data(), m.out);
+    for (int64_t r = 0; r < rows; ++r)
+      for (int64_t i = 0; i < m.out; ++i) y[r * m.out + i] = (m.bb[i] + y[r * m.out + i]) + z[r * m.out + i];
+  }
+
+  // MLP_res([f, e_k]) for A agents' K modes: f (A, F) once per agent, e (A, K, 2) -> y (A, K, out).
+  void mode_mlp(const Mlp& m, const float* f, int64_t A, const float* e, float* y) const {
+    const int64_t R = A * K, M = m.M, O = m.out;
+    std::vector<float> hf(A * M), h(R * M), yh(R * O), yf(A * O);
+    matmul_any(f, F, A, F, m.a, M, hf.data(), M);
+    for (int64_t r = 0; r < R; ++r) {  // (b + f W[:F]) + e W[F:]
+      const float* ek = e + r * 2;
+      float* row = h.data() + r * M;
+      const float* fr = hf.data() + (r / K) * M;
+      for (int64_t i = 0; i < M; ++i)
+        row[i] = (m.ba[i] + fr[i]) + (ek[0] * m.a[F * M + i] + ek[1] * m.a[(F + 1) * M + i]);
+      layer_norm_row(row, M, m.s, m.sb, kEps, true);
+    }
+    matmul_any(h.data(), M, R, M, m.b, O, yh.data(), O);  // ((b + h W[:M]) + f W[M:M+F]) + e W[M+F:]
+    matmul_any(f, F, A, F, m.b + M * O, O, yf.data(), O);
+    for (int64_t r = 0; r < R; ++r) {
+      const float* ek = e + r * 2;
+      for (int64_t i = 0; i < O; ++i)
+        y[r * O + i] = ((m.bb[i] + yh[r * O + i]) + yf[(r / K) * O + i]) +
+                       (ek[0] * m.b[(M + F) * O + i] + ek[1] * m.b[(M + F + 1) * O + i]);
+    }
+  }
+
+  void chunk(int64_t g, int64_t a0, int64_t a1) const {
+    const int64_t A = a1 - a0, E = 2 * K;
+    std::vector<float> f(A * F), e(A * E), r(A * E), body(A * K * 2 * (T - 1)), lg(A * K);
+    for (int64_t a = 0; a < A; ++a) {
+      std::memcpy(f.data() + a * F, agents + (g * n + a0 + a) * D, D * sizeof(float));
+      std::memcpy(f.data() + a * F + D, meta + (g * n + a0 + a) * 5, 5 * sizeof(float));
+    }
+    if (adaptive) {
+      const int64_t H = head_mlp.out;  // = F
+      std::vector<float> w(A * H), W1(A * E * F), b1(A * E), W2(A * E * E), b2(A * E);
+      mlp(head_mlp, f.data(), A, w.data());
+      matmul_any(w.data(), H, A, H, w1, E * F, W1.data(), E * F);
+      matmul_any(w.data(), H, A, H, wb1, E, b1.data(), E);
+      matmul_any(w.data(), H, A, H, w2, E * E, W2.data(), E * E);
+      matmul_any(w.data(), H, A, H, wb2, E, b2.data(), E);
+      for (int64_t a = 0; a < A; ++a) {
+        float hh[64], out[64];
+        const float* fa = f.data() + a * F;
+        for (int64_t o = 0; o < E; ++o) {
+          const float* W = W1.data() + (a * E + o) * F;
+          float s = 0.f;
+          for (int64_t i = 0; i < F; ++i) s += (W[i] + bw1[o * F + i]) * fa[i];
+          hh[o] = s + (b1[a * E + o] + bb1[o]);
+        }
+        layer_norm_row(hh, E, n1s, n1b, kEps, true);
+        for (int64_t o = 0; o < E; ++o) {
+          const float* W = W2.data() + (a * E + o) * E;
+          float s = 0.f;
+          for (int64_t i = 0; i < E; ++i) s += (W[i] + bw2[o * E + i]) * hh[i];
+          out[o] = s + (b2[a * E + o] + bb2[o]);
+        }
+        std::memcpy(e.data() + a * E, out, E * sizeof(float));
+      }
+    } else {
+      mlp(head_mlp, f.data(), A, e.data());
+    }
+    mode_mlp(refiner, f.data(), A, e.data(), r.data());  // (A, K, 2)
+    for (int64_t i = 0; i < A * E; ++i) r[i] = e[i] + r[i];
+    mode_mlp(trajectory, f.data(), A, r.data(), body.data());
+    mode_mlp(prob, f.data(), A, r.data(), lg.data());
+    for (int64_t a = 0; a < A; ++a) {
+      const int64_t row = g * n + a0 + a;
+      std::memcpy(endpoints + row * E, e.data() + a * E, E * sizeof(float));
+      std::memcpy(logits + row * K, lg.data() + a * K, K * sizeof(float));
+      for (int64_t k = 0; k < K; ++k) {
+        float* tr = traj + (row * K + k) * T * 2;
+        std::memcpy(tr, body.data() + (a * K + k) * 2 * (T - 1), 2 * (T - 1) * sizeof(float));
+        tr[2 * (T - 1)] = r[a * E + 2 * k], tr[2 * (T - 1) + 1] = r[a * E + 2 * k + 1];
+      }
+    }
+  }
+};
+
+}  // namespace
+
+// weights: the head's (adaptive: mlp a, ba, s, sb, b, bb, then weight_layer1, bias1,
+// weight_layer2, bias2 kernels and biases, norm1 scale and bias = 16; static: its MLP's 6),
+// then the refiner's, get_trajectory's and get_prob's 6 each.
+static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> meta, ffi::RemainingArgs weights,
+                               int64_t modes, int64_t steps, int64_t threads, ffi::ResultBuffer<ffi::F32> traj,
+                               ffi::ResultBuffer<ffi::F32> logits, ffi::ResultBuffer<ffi::F32> endpoints) {
+  const auto da = agents.dimensions(), dm = meta.dimensions();
+  if (da.size() != 3 || dm.size() != 3 || dm[0] != da[0] || dm[1] != da[1] || dm[2] != 5 || 2 * modes > 64)
+    return ffi::Error::InvalidArgument("decoder: agents (G, n, D), meta (G, n, 5), at most 32 modes");
+  const size_t nw = weights.size();
+  if (nw != 16 + 18 && nw != 6 + 18) return ffi::Error::InvalidArgument("decoder: 34 (adaptive) or 24 weight arrays");
+  std::vector<const float*> w(nw);
+  std::vector<std::vector<int64_t>> dims(nw);
+  for (size_t i = 0; i < nw; ++i) {
+    auto a = weights.get<ffi::Buffer<ffi::F32>>(i);
+    if (a.has_error()) return a.error();
+    w[i] = a->typed_data();
+    dims[i].assign(a->dimensions().begin(), a->dimensions().end());
+  }
+  Decoder d;
+  d.G = da[0], d.n = da[1], d.D = da[2], d.F = da[2] + 5, d.K = modes, d.T = steps;
+  d.adaptive = nw == 34;
+  d.agents = agents.typed_data(), d.meta = meta.typed_data();
+  d.traj = traj->typed_data(), d.logits = logits->typed_data(), d.endpoints = endpoints->typed_data();
+  size_t at = 0;
+  auto mlp = [&](Mlp& m) {
+    m.a = w[at], m.ba = w[at + 1], m.s = w[at + 2], m.sb = w[at + 3], m.b = w[at + 4], m.bb = w[at + 5];
+    m.in = dims[at][0], m.M = dims[at][1], m.out = dims[at + 4][1];
+    const bool ok = dims[at + 4][0] == m.M + m.in;
+    at += 6;
+    return ok;
+  };
+  bool ok = mlp(d.head_mlp);
+  if (d.adaptive) {
+    d.w1 = w[at], d.bw1 = w[at + 1], d.wb1 = w[at + 2], d.bb1 = w[at + 3];
+    d.w2 = w[at + 4], d.bw2 = w[at + 5], d.wb2 = w[at + 6], d.bb2 = w[at + 7], d.n1s = w[at + 8], d.n1b = w[at + 9];
+    ok = ok && dims[at][1] == 2 * modes * d.F && dims[at + 4][1] == 4 * modes * modes && d.head_mlp.out == d.F;
+    at += 10;
+  } else {
+    ok = ok && d.head_mlp.out == 2 * modes;
+  }
+  ok = mlp(d.refiner) && ok;
+  ok = mlp(d.trajectory) && ok;
+  ok = mlp(d.prob) && ok;
+  ok = ok && d.head_mlp.in == d.F && d.refiner.in == d.F + 2 && d.refiner.out == 2 && d.trajectory.out == 2 * (steps - 1) &&
+       d.prob.out == 1;
+  if (!ok) return ffi::Error::InvalidArgument("decoder: weight shapes do not fit the agents' width, modes and steps");
+  const int64_t per = (d.n + kAgents - 1) / kAgents, total = d.G * per;
+  Team::run(threads, 1, &total, [&d, per](int, int64_t c) {
+    const int64_t g = c / per, a0 = c % per * kAgents;
+    d.chunk(g, a0, std::min(d.n, a0 + kAgents));
+  });
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptDecoderInfer, DecoderInfer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .RemainingArgs()
+                                  .Attr<int64_t>("modes")
+                                  .Attr<int64_t>("steps")
+                                  .Attr<int64_t>("threads")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
