@@ -23,7 +23,7 @@ namespace {
 
 using namespace adapt;
 
-constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // tiles of 6 rows
+constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // at most; multiples of the products' 6-row tiles
 constexpr int kTile = 4;  // query rows per score tile
 constexpr float kEps = 1e-5f;
 
@@ -168,6 +168,29 @@ struct Block {
   }
 };
 
+// Chunks of about a quarter of a thread's share of the rows (so that a late helper still
+// finds work), in multiples of 6 rows, at most kKeyChunk / kQueryChunk.
+inline int64_t chunk_rows(int64_t rows, int64_t threads, int64_t most) {
+  const int64_t share = (rows + 4 * threads - 1) / (4 * threads);
+  return std::min(most, std::max<int64_t>(6, (share + 5) / 6 * 6));
+}
+
+void run(Block& b, int64_t threads) {
+  b.index();
+  const int64_t kr = chunk_rows(b.nK, threads, kKeyChunk), qr = chunk_rows(b.nQ, threads, kQueryChunk);
+  const int64_t kchunks = (b.nK + kr - 1) / kr, qchunks = (b.nQ + qr - 1) / qr;
+  const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
+  Team::run(threads, 2, totals, [&b, kchunks, qchunks, kr, qr](int phase, int64_t c) {
+    if (phase == 0) {
+      const int64_t g = c / kchunks, j0 = c % kchunks * kr;
+      b.keys(g, j0, std::min(b.nK, j0 + kr));
+    } else {
+      const int64_t g = c / qchunks, i0 = c % qchunks * qr;
+      b.queries(g, i0, std::min(b.nQ, i0 + qr));
+    }
+  });
+}
+
 }  // namespace
 
 static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
@@ -186,18 +209,7 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
     if (a.has_error()) return a.error();
     b.w[i] = a->typed_data();
   }
-  b.index();
-  const int64_t kchunks = (b.nK + kKeyChunk - 1) / kKeyChunk, qchunks = (b.nQ + kQueryChunk - 1) / kQueryChunk;
-  const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
-  Team::run(threads, 2, totals, [&b, kchunks, qchunks](int phase, int64_t c) {
-    if (phase == 0) {
-      const int64_t g = c / kchunks, j0 = c % kchunks * kKeyChunk;
-      b.keys(g, j0, std::min(b.nK, j0 + kKeyChunk));
-    } else {
-      const int64_t g = c / qchunks, i0 = c % qchunks * kQueryChunk;
-      b.queries(g, i0, std::min(b.nQ, i0 + kQueryChunk));
-    }
-  });
+  run(b, threads);
   return ffi::Error::Success();
 }
 
