@@ -16,9 +16,10 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
 
 They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
 and make the full-size batch-64 train step about 2× faster and one scene's prediction about
-SPEEDUP× faster on this project's 2-core CPU (benchmark/NOTES.md). The sources are compiled
-with g++ on first use into a cache folder (`$ADAPT_KERNEL_CACHE`, default `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed
-by a hash of the sources, the flags and the jaxlib version, and written atomically.
+1.7× faster on this project's 2-core CPU (benchmark/NOTES.md). The sources are compiled
+with g++ on first use into a cache folder (`$ADAPT_KERNEL_CACHE`, default
+`$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed by a hash of the sources and
+their headers, the flags and the jaxlib version, and written atomically.
 `status()` says why they cannot be used (no x86-64 Linux with AVX-512, no compiler, a failed
 build). Each device runs its own calls: a sharded train step uses `jax.shard_map`
 (`train.flat_all_reduce`); under XLA's automatic partitioning the calls' inputs are

@@ -1,14 +1,16 @@
 // The forward pass of one attention block of adapt_jax/model/attention.py on packed rows
-// (model.cpu_kernels, inference), fused into one call whose chunks the process's helper threads share (dense.h):
+// (model.cpu_kernels, inference), fused into one call whose chunks the process's helper
+// threads share (dense.h):
 //   q = x Wq + bq, k = kv Wk, v = kv Wv + bv (heads of 16), every query attends to every
 //   key of its scene (softmax(q kᵀ / 4), no dropout), a = ctx Wo + bo,
-//   x1 = LN1(a + x), out = LN2(W2ᵀ relu(LN(x1 W1 + b1)) + b2 + x1).
+//   x1 = LN1(a + x), out = LN2(relu(LN(x1 W1 + b1)) W2 + b2 + x1).
 // Phase 1 projects the keys and values (chunks of key rows), phase 2 runs everything else
 // on chunks of query rows, which need no other query row. Rows without keys (unused pack
 // rows, scenes without keys) get a zero context, as in the training kernels.
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #include <immintrin.h>
@@ -29,11 +31,38 @@ constexpr float kEps = 1e-5f;
 
 enum Weight { Wq, Bq, Wk, Wv, Bv, Wo, Bo, N1s, N1b, W1, B1, Nfs, Nfb, W2, B2, N2s, N2b, kWeights };
 
-// Per group: each scene's rows [q0, q1) and keys [k0, k1) in the packed arrays, and its keys'
-// offset in the transposed-key and value scratch (in padded key columns).
+// Per group: each scene's keys [k0, k1) in the packed rows, and their offset in the
+// transposed-key and value scratch (in padded key columns).
 struct Ranges {
-  std::vector<int64_t> q0, q1, k0, k1, col;
+  std::vector<int64_t> k0, k1, col;
 };
+
+// exp(s - max) of R score rows in place, over their first Kc of Kp columns (the rest 0), and
+// 1 / the row sums in inv: the normalization is applied to the context instead.
+template <int R>
+inline void exp_rows(float* __restrict s, int64_t Kc, int64_t Kp, float* inv) {
+  const int64_t full = Kc / 16 * 16;
+  const __mmask16 tail = static_cast<__mmask16>((1u << (Kc - full)) - 1u);
+  for (int r = 0; r < R; ++r) {
+    float* x = s + r * Kp;
+    __m512 vmax = _mm512_set1_ps(-3.0e38f);
+    for (int64_t j = 0; j < full; j += 16) vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(x + j));
+    if (tail) vmax = _mm512_mask_max_ps(vmax, tail, vmax, _mm512_loadu_ps(x + full));
+    const __m512 mx = _mm512_set1_ps(_mm512_reduce_max_ps(vmax));
+    __m512 vsum = _mm512_setzero_ps();
+    for (int64_t j = 0; j < full; j += 16) {
+      const __m512 e = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + j), mx));
+      _mm512_storeu_ps(x + j, e);
+      vsum = _mm512_add_ps(vsum, e);
+    }
+    if (full < Kp) {
+      const __m512 e = _mm512_maskz_mov_ps(tail, exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + full), mx)));
+      _mm512_storeu_ps(x + full, e);
+      vsum = _mm512_add_ps(vsum, e);
+    }
+    inv[r] = 1.f / _mm512_reduce_add_ps(vsum);
+  }
+}
 
 struct Block {
   int64_t G, nQ, nK, D, H, scenes, width;  // width: padded key columns per group
@@ -42,29 +71,46 @@ struct Block {
   const float* w[kWeights];
   float* out;
   std::vector<Ranges> ranges;
-  std::vector<float> kT, vr;  // (G, H, 16 * width) per-scene (16, Kp) blocks; (G, H, width, 16)
+  std::unique_ptr<float[]> kT, vr;  // (G, H, 16 * width) per-scene (16, Kp) blocks; (G, H, width, 16)
 
   static int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
 
-  void index() {
+  // The scenes' key ranges and the scratch; false when the scene ids do not ascend.
+  bool index() {
     ranges.resize(G);
     width = 0;
     for (int64_t g = 0; g < G; ++g) {
       Ranges& R = ranges[g];
-      for (auto* v : {&R.q0, &R.q1, &R.k0, &R.k1, &R.col}) v->assign(scenes, 0);
+      for (auto* v : {&R.k0, &R.k1, &R.col}) v->assign(scenes, 0);
       const int32_t *qs = q_scene + g * nQ, *ks = k_scene + g * nK;
-      int64_t q = 0, k = 0, col = 0;
+      int64_t k = 0, col = 0;
       for (int64_t s = 0; s < scenes; ++s) {
-        R.q0[s] = q, R.k0[s] = k, R.col[s] = col;
-        while (q < nQ && qs[q] == s) ++q;
+        R.k0[s] = k, R.col[s] = col;
         while (k < nK && ks[k] == s) ++k;
-        R.q1[s] = q, R.k1[s] = k;
+        R.k1[s] = k;
         col += pad16(k - R.k0[s]);
       }
+      for (; k < nK; ++k)
+        if (ks[k] >= 0 && ks[k] < scenes) return false;
+      for (int64_t q = 1; q < nQ; ++q)
+        if (qs[q] < qs[q - 1]) return false;
       width = std::max(width, col);
     }
-    kT.assign(G * H * 16 * width, 0.f);
-    vr.assign(G * H * width * 16, 0.f);
+    // uninitialized but for the key blocks' padding columns (their scores must be finite);
+    // no value row past a scene's keys is read
+    kT.reset(new float[G * H * 16 * width]);
+    vr.reset(new float[G * H * width * 16]);
+    for (int64_t g = 0; g < G; ++g)
+      for (int64_t s = 0; s < scenes; ++s) {
+        const Ranges& R = ranges[g];
+        const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
+        for (int64_t h = 0; h < H; ++h)
+          for (int d = 0; d < 16; ++d) {
+            float* row = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s] + d * Kp;
+            std::fill(row + Kc, row + Kp, 0.f);
+          }
+      }
+    return true;
   }
 
   // Phase 1: keys and values of key rows [j0, j1) of group g into their scene's blocks.
@@ -83,11 +129,11 @@ struct Block {
       if (s >= 0 && s < scenes) {
         const int64_t Kp = pad16(R.k1[s] - R.k0[s]), c0 = j0 + t - R.k0[s];
         for (int64_t h = 0; h < H; ++h) {
-          float* kt = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s] + c0;
+          float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s] + c0;
           for (int d = 0; d < 16; ++d)
             for (int64_t i = t; i < e; ++i) kt[d * Kp + i - t] = kp[i * D + h * 16 + d];
           const __m512 bias = _mm512_loadu_ps(w[Bv] + h * 16);
-          float* vv = vr.data() + ((g * H + h) * width + R.col[s] + c0) * 16;
+          float* vv = vr.get() + ((g * H + h) * width + R.col[s] + c0) * 16;
           for (int64_t i = t; i < e; ++i)
             _mm512_storeu_ps(vv + (i - t) * 16, _mm512_add_ps(_mm512_loadu_ps(vp.data() + i * D + h * 16), bias));
         }
@@ -96,23 +142,24 @@ struct Block {
     }
   }
 
-  // The context of rows [a, b) of scene s (all in this chunk, offset i0) into ctx (T, D).
+  // The context of the chunk's rows r .. r + Rn - 1 (all of scene s; qs their scaled
+  // queries) into ctx (T, D).
   template <int Rn>
-  void attend(int64_t g, int64_t s, int64_t r, const float* qs, float* ctx, std::vector<float>& sc,
-              const std::vector<float>& bias) {
+  void attend(int64_t g, int64_t s, int64_t r, const float* qs, float* ctx, std::vector<float>& sc) {
     const Ranges& R = ranges[g];
     const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
     for (int64_t h = 0; h < H; ++h) {
       alignas(64) float qh[Rn * 16];
       for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
-      const float* kt = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s];
-      const float* vv = vr.data() + ((g * H + h) * width + R.col[s]) * 16;
+      const float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s];
+      const float* vv = vr.get() + ((g * H + h) * width + R.col[s]) * 16;
       dots<Rn>(qh, kt, Kp, sc.data());
-      float m[Rn], l[Rn];
-      softmax_rows<Rn>(sc.data(), bias.data(), Kp, m, l, false);
+      float inv[Rn];
+      exp_rows<Rn>(sc.data(), Kc, Kp, inv);
       __m512 o[Rn];
       weighted_rows<Rn>(sc.data(), Kp, vv, Kc, o);
-      for (int i = 0; i < Rn; ++i) _mm512_storeu_ps(ctx + (r + i) * D + h * 16, o[i]);
+      for (int i = 0; i < Rn; ++i)
+        _mm512_storeu_ps(ctx + (r + i) * D + h * 16, _mm512_mul_ps(o[i], _mm512_set1_ps(inv[i])));
     }
   }
 
@@ -120,7 +167,7 @@ struct Block {
   void queries(int64_t g, int64_t i0, int64_t i1) {
     const int64_t T = i1 - i0;
     const float* xs = x + (g * nQ + i0) * D;
-    std::vector<float> qs(T * D), ctx(T * D, 0.f), y(T * D), hmid(T * D), sc, bias;
+    std::vector<float> qs(T * D), ctx(T * D, 0.f), y(T * D), hmid(T * D), sc;
     matmul(xs, D, T, D, w[Wq], D, qs.data(), D);
     for (int64_t t = 0; t < T; ++t)
       for (int64_t i = 0; i < D; ++i) qs[t * D + i] = (qs[t * D + i] + w[Bq][i]) * 0.25f;
@@ -131,16 +178,13 @@ struct Block {
       int64_t e = t + 1;
       while (e < T && qsc[i0 + e] == s) ++e;
       if (s >= 0 && s < scenes && R.k1[s] > R.k0[s]) {
-        const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
-        sc.resize(kTile * Kp);
-        bias.assign(kTile * Kp, 0.f);
-        for (int i = 0; i < kTile; ++i) std::fill(bias.begin() + i * Kp + Kc, bias.begin() + (i + 1) * Kp, -3.0e38f);
+        sc.resize(kTile * pad16(R.k1[s] - R.k0[s]));
         int64_t r = t;
-        for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, r, qs.data(), ctx.data(), sc, bias);
+        for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, r, qs.data(), ctx.data(), sc);
         switch (e - r) {
-          case 3: attend<3>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
-          case 2: attend<2>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
-          case 1: attend<1>(g, s, r, qs.data(), ctx.data(), sc, bias); break;
+          case 3: attend<3>(g, s, r, qs.data(), ctx.data(), sc); break;
+          case 2: attend<2>(g, s, r, qs.data(), ctx.data(), sc); break;
+          case 1: attend<1>(g, s, r, qs.data(), ctx.data(), sc); break;
           default: break;
         }
       }
@@ -176,7 +220,6 @@ inline int64_t chunk_rows(int64_t rows, int64_t threads, int64_t most) {
 }
 
 void run(Block& b, int64_t threads) {
-  b.index();
   const int64_t kr = chunk_rows(b.nK, threads, kKeyChunk), qr = chunk_rows(b.nQ, threads, kQueryChunk);
   const int64_t kchunks = (b.nK + kr - 1) / kr, qchunks = (b.nQ + qr - 1) / qr;
   const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
@@ -207,8 +250,12 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   for (int i = 0; i < kWeights; ++i) {
     auto a = weights.get<ffi::Buffer<ffi::F32>>(i);
     if (a.has_error()) return a.error();
+    const bool matrix = i == Wq || i == Wk || i == Wv || i == Wo || i == W1 || i == W2;
+    if (a->element_count() != static_cast<size_t>(matrix ? b.D * b.D : b.D))
+      return ffi::Error::InvalidArgument("attention block: weights of (D, D) and (D,) expected");
     b.w[i] = a->typed_data();
   }
+  if (!b.index()) return ffi::Error::InvalidArgument("attention block: the rows' scene ids must ascend");
   run(b, threads);
   return ffi::Error::Success();
 }

@@ -158,10 +158,17 @@ static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F3
   d.agents = agents.typed_data(), d.meta = meta.typed_data();
   d.traj = traj->typed_data(), d.logits = logits->typed_data(), d.endpoints = endpoints->typed_data();
   size_t at = 0;
+  auto size = [&](size_t i) {
+    int64_t n = 1;
+    for (int64_t d : dims[i]) n *= d;
+    return n;
+  };
   auto mlp = [&](Mlp& m) {
+    if (dims[at].size() != 2 || dims[at + 4].size() != 2) return false;
     m.a = w[at], m.ba = w[at + 1], m.s = w[at + 2], m.sb = w[at + 3], m.b = w[at + 4], m.bb = w[at + 5];
     m.in = dims[at][0], m.M = dims[at][1], m.out = dims[at + 4][1];
-    const bool ok = dims[at + 4][0] == m.M + m.in;
+    const bool ok = dims[at + 4][0] == m.M + m.in && size(at + 1) == m.M && size(at + 2) == m.M &&
+                    size(at + 3) == m.M && size(at + 5) == m.out;
     at += 6;
     return ok;
   };
@@ -169,7 +176,10 @@ static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F3
   if (d.adaptive) {
     d.w1 = w[at], d.bw1 = w[at + 1], d.wb1 = w[at + 2], d.bb1 = w[at + 3];
     d.w2 = w[at + 4], d.bw2 = w[at + 5], d.wb2 = w[at + 6], d.bb2 = w[at + 7], d.n1s = w[at + 8], d.n1b = w[at + 9];
-    ok = ok && dims[at][1] == 2 * modes * d.F && dims[at + 4][1] == 4 * modes * modes && d.head_mlp.out == d.F;
+    const int64_t E = 2 * modes, H = d.head_mlp.out;
+    ok = ok && H == d.F && size(at) == H * E * d.F && size(at + 1) == E * d.F && size(at + 2) == H * E &&
+         size(at + 3) == E && size(at + 4) == H * E * E && size(at + 5) == E * E && size(at + 6) == H * E &&
+         size(at + 7) == E && size(at + 8) == E && size(at + 9) == E;
     at += 10;
   } else {
     ok = ok && d.head_mlp.out == 2 * modes;

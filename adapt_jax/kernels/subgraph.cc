@@ -25,7 +25,9 @@ using namespace adapt;
 
 constexpr int64_t kChunkRows = 48;
 constexpr float kEps = 1e-5f;
-constexpr int kPerLayer = 6;  // w1 (whole: layer 0 reads its rows [lo, hi), later ones [0, H) and [H, 2H)), b1, scale, bias, w2, b2
+// per layer: W1 whole (layer 0 reads its rows [lo, hi), later ones [0, H) for h and [H, 2H)
+// for pooled), b1, LN scale and bias, W2, b2
+constexpr int kPerLayer = 6;
 
 struct Subgraph {
   int64_t G, S, V, F, lo, hi, D, layers;  // vectors (G, S * V, F), mask (G, S * V); out (G, S, D)
@@ -117,11 +119,17 @@ static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> 
     auto a = weights.get<ffi::Buffer<ffi::F32>>(i);
     if (a.has_error()) return a.error();
     s.w.push_back(a->typed_data());
-    if (i % kPerLayer == 0) {  // W1: layer 0 reads F rows, later ones 2H = D
+    const size_t j = i % kPerLayer, count = a->element_count();
+    if (j == 0) {  // W1: layer 0 reads F rows, later ones 2H = D
       const auto dw = a->dimensions();
       if (dw.size() != 2 || dw[1] % 16 || dw[0] != (i == 0 ? s.F : s.D))
         return ffi::Error::InvalidArgument("subgraph: W1 (F or D, M), M a multiple of 16");
       s.M.push_back(dw[1]);
+    } else {
+      const int64_t M = s.M.back(), H = s.D / 2;
+      const int64_t want = j <= 3 ? M : j == 4 ? M * H : H;  // b1, scale, bias (M); W2 (M, H); b2 (H)
+      if (count != static_cast<size_t>(want))
+        return ffi::Error::InvalidArgument("subgraph: a layer's weights do not fit its W1 and D");
     }
   }
   // chunks of whole polylines with about kChunkRows real vectors each, covering [0, S) per group
