@@ -194,20 +194,20 @@ struct Block {
     for (int64_t t = 0; t < T; ++t) {
       float* row = y.data() + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[Bo][i]) + xs[t * D + i];
-      layer_norm_row(row, D, w[N1s], w[N1b], kEps, false);
+      layer_norm_row(row, row, D, w[N1s], w[N1b], kEps, false);
     }
     matmul(y.data(), D, T, D, w[W1], D, hmid.data(), D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = hmid.data() + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] += w[B1][i];
-      layer_norm_row(row, D, w[Nfs], w[Nfb], kEps, true);
+      layer_norm_row(row, row, D, w[Nfs], w[Nfb], kEps, true);
     }
     float* o = out + (g * nQ + i0) * D;
     matmul(hmid.data(), D, T, D, w[W2], D, o, D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = o + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[B2][i]) + y[t * D + i];
-      layer_norm_row(row, D, w[N2s], w[N2b], kEps, false);
+      layer_norm_row(row, row, D, w[N2s], w[N2b], kEps, false);
     }
   }
 };

@@ -47,7 +47,7 @@ struct Decoder {
     for (int64_t r = 0; r < rows; ++r) {
       float* row = h.data() + r * m.M;
       for (int64_t i = 0; i < m.M; ++i) row[i] += m.ba[i];
-      layer_norm_row(row, m.M, m.s, m.sb, kEps, true);
+      layer_norm_row(row, row, m.M, m.s, m.sb, kEps, true);
     }
     matmul_any(h.data(), m.M, rows, m.M, m.b, m.out, y, m.out);
     matmul_any(x, m.in, rows, m.in, m.b + m.M * m.out, m.out, z.data(), m.out);
@@ -66,7 +66,7 @@ struct Decoder {
       const float* fr = hf.data() + (r / K) * M;
       for (int64_t i = 0; i < M; ++i)
         row[i] = (m.ba[i] + fr[i]) + (ek[0] * m.a[F * M + i] + ek[1] * m.a[(F + 1) * M + i]);
-      layer_norm_row(row, M, m.s, m.sb, kEps, true);
+      layer_norm_row(row, row, M, m.s, m.sb, kEps, true);
     }
     matmul_any(h.data(), M, R, M, m.b, O, yh.data(), O);  // ((b + h W[:M]) + f W[M:M+F]) + e W[M+F:]
     matmul_any(f, F, A, F, m.b + M * O, O, yf.data(), O);
@@ -102,7 +102,7 @@ struct Decoder {
           for (int64_t i = 0; i < F; ++i) s += (W[i] + bw1[o * F + i]) * fa[i];
           hh[o] = s + (b1[a * E + o] + bb1[o]);
         }
-        layer_norm_row(hh, E, n1s, n1b, kEps, true);
+        layer_norm_row(hh, hh, E, n1s, n1b, kEps, true);
         for (int64_t o = 0; o < E; ++o) {
           const float* W = W2.data() + (a * E + o) * E;
           float s = 0.f;

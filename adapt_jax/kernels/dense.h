@@ -1,5 +1,5 @@
-// Row-wise pieces of the fused inference kernels (block.cc): dense products of a few rows
-// in AVX-512 register tiles, the LayerNorm of one row (the formulas of layer_norm.cc), and
+// Row-wise pieces of the C++ kernels: dense products of a few rows in AVX-512 register
+// tiles (the fused inference kernels), the LayerNorm of one row (all of them), and
 // `Team`, which shares a call's chunks of work with the process's helper threads.
 #pragma once
 
@@ -123,9 +123,11 @@ inline void matmul_any(const float* x, int64_t ldx, int64_t T, int64_t I, const 
   }
 }
 
-// LayerNorm of one row in place, as layer_norm.cc's forward: (x - mean) * (rstd * g) + b,
-// rstd = 1 / sqrt(E[(x - mean)^2] + eps); then max(., 0) when relu.
-inline void layer_norm_row(float* x, int64_t D, const float* g, const float* b, float eps, bool relu) {
+// LayerNorm of one row, the formulas of adapt_jax/model/mlp.py (layer_norm.cc's forward and
+// the fused kernels): out = (x - mean) * (rstd * g) + b, rstd = 1 / sqrt(E[(x - mean)^2] + eps),
+// then max(out, 0) when relu (NaN stays NaN, as in XLA); out may be x. Returns rstd.
+inline float layer_norm_row(const float* x, float* out, int64_t D, const float* g, const float* b, float eps,
+                            bool relu) {
   float sum = 0.f;
 #pragma omp simd reduction(+ : sum)
   for (int64_t i = 0; i < D; ++i) sum += x[i];
@@ -137,9 +139,10 @@ inline void layer_norm_row(float* x, int64_t D, const float* g, const float* b, 
     sq += c * c;
   }
   const float rstd = 1.f / std::sqrt(sq / D + eps);
-  for (int64_t i = 0; i < D; ++i) x[i] = (x[i] - mean) * (rstd * g[i]) + b[i];
+  for (int64_t i = 0; i < D; ++i) out[i] = (x[i] - mean) * (rstd * g[i]) + b[i];
   if (relu)
-    for (int64_t i = 0; i < D; ++i) x[i] = std::max(x[i], 0.f);
+    for (int64_t i = 0; i < D; ++i) out[i] = std::max(out[i], 0.f);
+  return rstd;
 }
 
 // Phases of chunks: every chunk of phase p may start once all of phase p - 1 are done. The

@@ -7,6 +7,7 @@
 #include <cstdint>
 
 #include "xla/ffi/api/ffi.h"
+#include "dense.h"
 
 namespace ffi = xla::ffi;
 
@@ -22,20 +23,7 @@ static ffi::Error LnForward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> scale
   float* ys = y->typed_data();
   float* rs = rstd_out->typed_data();
   for (int64_t r = 0; r < R; ++r) {
-    const float* row = xs + r * D;
-    float* out = ys + r * D;
-    float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-    for (int64_t i = 0; i < D; ++i) sum += row[i];
-    const float mean = sum / D;
-    float sq = 0.f;
-#pragma omp simd reduction(+ : sq)
-    for (int64_t i = 0; i < D; ++i) { const float c = row[i] - mean; sq += c * c; }
-    const float rstd = 1.f / std::sqrt(sq / D + eps);
-    rs[r] = rstd;
-    for (int64_t i = 0; i < D; ++i) out[i] = (row[i] - mean) * (rstd * g[i]) + b[i];
-    if (relu)
-      for (int64_t i = 0; i < D; ++i) out[i] = std::max(out[i], 0.f);  // NaN stays NaN, as in XLA
+    rs[r] = adapt::layer_norm_row(xs + r * D, ys + r * D, D, g, b, eps, relu);
   }
   return ffi::Error::Success();
 }
