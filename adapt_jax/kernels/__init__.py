@@ -285,9 +285,9 @@ ragged_attention_core.defvjp(_ragged_forward, _ragged_backward)
 def call_threads() -> int:
     """The threads one fused call may use (its own and helper threads): this process's CPUs
     divided among the devices that run the computation at once (the manual axes of an
-    enclosing `jax.shard_map`): a helper on a core that another device's work holds made
-    batch-64 prediction on 2 devices 18 % slower (234 vs 198 ms). The helper pool has a
-    thread per CPU beyond the first, or $ADAPT_KERNEL_THREADS - 1."""
+    enclosing `jax.shard_map`): with a helper on a core that another device's work holds,
+    batch-64 prediction on 2 devices took 233.7 ms, without it 190.5 ms (benchmark/NOTES.md).
+    The helper pool has a thread per CPU beyond the first, or $ADAPT_KERNEL_THREADS - 1."""
     mesh = jax.sharding.get_abstract_mesh()
     devices = 1
     if not mesh.empty:
