@@ -221,23 +221,31 @@ def measure(call: Callable[[], Any], repeats: int, warmup: int) -> dict[str, Any
     return _stats(times)
 
 
-def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int, warm: int = 0
-                        ) -> dict[str, dict[str, Any]]:
+def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int, warm: int = 0,
+                        warm_s: float = 0.0) -> dict[str, dict[str, Any]]:
     """Like `measure` for several calls (already warm), timed in rounds (a, b, c, then b, c,
     a, ...: the order rotates, so that no call always runs right after the same other one)
     so that a change of the machine's load during the run hits all of them alike; round i of
-    every call is `times_s[i]`, which pairs them for per-round ratios. `warm`: untimed calls
-    of each right before its timed one. This machine runs the first work after a pause, or
-    after a stretch with one core idle (another system's single-threaded phases), up to 50 %
-    slower for a few hundred ms (a numpy matmul loop too; benchmark/NOTES.md): with `warm`
-    each system is timed in its steady state, as in a training loop."""
+    every call is `times_s[i]`, which pairs them for per-round ratios.
+
+    Before each timed call, untimed calls of the same one: `warm` of them, and more until
+    they have run for `warm_s` seconds, so that each system is timed in its steady state,
+    as in a training loop, not in the wake of the one before it. This machine runs the
+    first work after a pause, or after a stretch with one core idle (another system's
+    single-threaded phases), up to 50 % slower for a few hundred ms (a numpy matmul loop
+    too), and torch's OpenMP threads keep spinning after its call: one-scene JAX predictions
+    after an official one took 5.97 ms after one untimed call of their own, 4.96 ms after
+    three and 4.63 ms after five, against 4.57 ms right after one another (medians of 40;
+    benchmark/NOTES.md, ninth stop)."""
     times: dict[str, list[float]] = {n: [] for n in calls}
     names = list(calls)
     for r in range(max(1, repeats)):
         for name in names[r % len(names):] + names[:r % len(names)]:
             call = calls[name]
-            for _ in range(warm):
+            n, t_warm = 0, time.perf_counter()
+            while n < warm or time.perf_counter() - t_warm < warm_s:
                 call()
+                n += 1
             t0 = time.perf_counter()
             call()
             times[name].append(time.perf_counter() - t0)
@@ -390,6 +398,7 @@ class JaxSystem:
         self._steps: dict[tuple, Any] = {}
         self._forwards: dict[tuple, Any] = {}
         self._compiled: dict[tuple, Any] = {}
+        self._step_compiled: dict[tuple, Any] = {}
 
     def layout(self, batch_size: int) -> tuple[int, int]:
         """(devices, microbatches) a batch of `batch_size` scenes runs with: sharded when the
@@ -475,6 +484,13 @@ class JaxSystem:
         data = self._sharding(self.layout(batch.shape["B"])[0])[1]
         return self.jax.device_put(batch, data) if data is not None else self.jax.device_put(batch)
 
+    def feed(self, batch: Batch) -> Batch:
+        """`batch` as a timed prediction hands it to the compiled forward. On one device the
+        numpy batch itself: the compiled call copies its leaves in, about 1.2 ms faster for
+        a one-scene batch than `jax.device_put` of the pytree (benchmark/NOTES.md, ninth
+        stop). Sharded batches: `put` (the compiled call was no faster there)."""
+        return batch if self._sharding(self.layout(batch.shape["B"])[0])[1] is None else self.put(batch)
+
     def compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
         """AOT-compiles `fn` for `args` (static ones included; the compiled call takes only
         the others); -> (compiled, trace/lower and compile seconds, XLA's FLOP count and
@@ -504,10 +520,14 @@ class JaxSystem:
         for one vector-packing budget that holds all of them."""
         B = batches[0].shape["B"]
         state = self.fresh_state(B)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # donation notes on backends that ignore it
-            compiled, info = self.compile(self.make_step(B, dropout), state, batches[0],
-                                          self.pack_for(batches, pack_vectors))
+        pack = self.pack_for(batches, pack_vectors)
+        key = (dropout, pack, tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batches[0])))
+        if key not in self._step_compiled:  # `precompile_steps` may have done it
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # donation notes on backends that ignore it
+                self._step_compiled[key] = self.compile(self.make_step(B, dropout), state, batches[0], pack)
+        compiled, info = self._step_compiled[key]
+        info = dict(info)
         devices, micro = self.layout(B)
         # XLA's cost analysis is per device and counts a loop body once: the step's work is
         # devices x M times it (the Adam update outside the loop, < 0.1 % of a step, is then
@@ -526,31 +546,52 @@ class JaxSystem:
     def train_call(self, batches: Sequence[Batch]) -> tuple[Callable[[], Any], dict[str, float]]:
         return self.stepper(batches)
 
+    def precompile_steps(self, batch_sets: Sequence[Sequence[Batch]]) -> None:
+        """Compiles the train steps for several sets of host batches two at a time (XLA's
+        compiler runs on one core; the benchmark's wall time), for `stepper` to reuse on
+        the same batches as `Runner.train` places them; their `compile_s` is then each
+        compile's time beside the other."""
+        import concurrent.futures
+
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            list(pool.map(lambda bs: self.stepper([self.put(self.train_batch(b)) for b in bs]), batch_sets))
+
     def _params_for(self, batch_size: int):
         repl = self._sharding(self.layout(batch_size)[0])[0]
         return self.params if repl is None else self.jax.device_put(self.params, repl)
 
-    def _forward_compiled(self, batch: Batch) -> tuple[Any, Any, dict[str, float]]:
+    def _forward_compiled(self, batch: Batch) -> tuple[Callable[[Batch], Any], dict[str, float]]:
+        """-> (a compiled forward `call(batch) -> ADAPTOutput` for batches shaped like `batch`,
+        its compile info). On one device the weights are compiled into the program as
+        constants (a predictor of fixed weights, like the torch modules holding theirs), so
+        that a call hands XLA the batch's 10 arrays instead of 284: one-scene predictions
+        took 5.22 instead of 5.43 ms, with the same outputs (benchmark/NOTES.md, ninth stop)."""
         B = batch.shape["B"]
         pack = self.pack_for([batch])
         key = (tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch)), pack)
         if key not in self._compiled:  # once per shape and packing budget
             params = self._params_for(B)
-            compiled, info = self.compile(self._forward(B), params, batch, pack)
             devices, micro = self.layout(B)
+            forward = self._forward(B)
+            if devices == 1:
+                compiled, info = self.compile(self.jax.jit(lambda b: forward(params, b, pack)), batch)
+                call = compiled
+            else:
+                compiled, info = self.compile(forward, params, batch, pack)
+                call = functools.partial(compiled, params)
             # per device, the lax.map body counted once (as for the train step)
-            self._compiled[key] = (compiled, params, dict(info, devices=devices, microbatches=micro,
-                                                          flops=info["flops"] * devices * micro))
+            self._compiled[key] = (call, dict(info, devices=devices, microbatches=micro,
+                                              flops=info["flops"] * devices * micro))
         return self._compiled[key]
 
     def predict_fn(self, batch: Batch) -> tuple[Callable[[Batch], Any], dict[str, float]]:
         """A call running one forward pass on a batch shaped like `batch` (compiled now)."""
-        compiled, params, info = self._forward_compiled(batch)
-        return (lambda b: compiled(params, b).trajectories.block_until_ready()), info
+        call, info = self._forward_compiled(batch)
+        return (lambda b: call(b).trajectories.block_until_ready()), info
 
     def losses(self, batch: Batch) -> tuple[float, np.ndarray]:
-        compiled, params, _ = self._forward_compiled(batch)
-        out = compiled(params, batch)
+        call, _ = self._forward_compiled(batch)
+        out = call(batch)
         return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
 
 
@@ -710,8 +751,9 @@ class Plan:
     small_train_repeats: int = 5  # for batches of 16 or fewer (7 before the sixth stop)
     train_warmup: int = 1
     round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
+    round_warmup_s: float = 0.025  # and more of them until they have run this long
     predict_repeats: int = 3
-    latency_repeats: int = 15
+    latency_repeats: int = 31  # one-scene rounds are short: many of them (15 before the ninth stop)
     scaling_repeats: int = 7
     interaction_cases: int = 16
     interaction_batch: int = 16
@@ -731,7 +773,7 @@ class Plan:
                     scaling_agents=(8,), scaling_lanes=30, agents=(4, 8), lanes=(10, 30),
                     distinct_batches=1, train_repeats=2, small_train_repeats=2, train_warmup=1, predict_repeats=2,
                     latency_repeats=3, scaling_repeats=2, interaction_cases=6, interaction_batch=1,
-                    profile_batch=1, common_pad=True, round_warmup=0,
+                    profile_batch=1, common_pad=True, round_warmup=0, round_warmup_s=0.0,
                     compiler_options={"xla_backend_optimization_level": 0}, jax_microbatch=2)
         else:
             p = cls()
@@ -771,14 +813,15 @@ class Runner:
 
     def _scenes_to_predictions(self, name: str, system: Any, scenes: Sequence[SceneDict], batch: Batch):
         """A call predicting `scenes` from the scene dicts, each system's own conversion timed
-        with its forward (JAX: collate to `batch`'s shape and device_put; the torch reference:
+        with its forward (JAX: collate to `batch`'s shape, then `JaxSystem.feed`; the torch reference:
         the same collate and torch tensors; official: its per-scene tensors, padded inside its
         forward), so that no system's padding is left out of the time."""
         fn, info = system.predict_fn(self._inputs(name, scenes, batch))
         if name == "official":
             return (lambda: fn(system.put(scenes))), info
         pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
-        return (lambda: fn(system.put(make_batch(scenes, pad)))), info
+        feed = getattr(system, "feed", system.put)
+        return (lambda: fn(feed(make_batch(scenes, pad)))), info
 
     def _warm(self, label: str, make: Callable[[str, Any], tuple[Callable[[], Any], dict]],
               warmup: int) -> tuple[dict[str, Callable[[], Any]], dict[str, dict]]:
@@ -811,7 +854,7 @@ class Runner:
         calls, infos = self._warm(label, make, self.plan.train_warmup)
         _log(f"{label}: timed steps, interleaved")
         repeats = self.plan.small_train_repeats if entry["batch_size"] <= 16 else self.plan.train_repeats
-        times = measure_interleaved(calls, repeats, self.plan.round_warmup)
+        times = measure_interleaved(calls, repeats, self.plan.round_warmup, self.plan.round_warmup_s)
         flops = infos["jax"]["flops"] if "jax" in infos else float("nan")
         for name in self.systems:
             r = dict(times[name], **infos[name])
@@ -828,7 +871,7 @@ class Runner:
         entry: dict[str, Any] = dict(batch_size=len(scenes), padded_shape=batch.shape)
         calls, infos = self._warm(f"predict {label}",
                                   lambda n, s: self._scenes_to_predictions(n, s, scenes, batch), warmup)
-        times = measure_interleaved(calls, repeats, self.plan.round_warmup)
+        times = measure_interleaved(calls, repeats, self.plan.round_warmup, self.plan.round_warmup_s)
         for name in self.systems:
             entry[name] = dict(times[name], **infos[name], scenes_per_s=len(scenes) / times[name]["median_s"])
         entry["ratios"] = _ratios(entry)
@@ -856,7 +899,7 @@ class Runner:
         for n, scene, batch in zip(p.scaling_agents, scenes, batches):
             calls, _ = self._warm(f"scaling {n} agents",
                                   lambda name, s: self._scenes_to_predictions(name, s, [scene], batch), 2)
-            one = measure_interleaved(calls, p.scaling_repeats, p.round_warmup)
+            one = measure_interleaved(calls, p.scaling_repeats, p.round_warmup, p.round_warmup_s)
             for name, call in calls.items():
                 t0 = time.perf_counter()
                 for _ in range(n):  # agent i as the focal agent: the same scene, the same cost
@@ -1214,6 +1257,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JAX CPU devices the JAX steps are sharded over (XLA's "
                          "--xla_force_host_platform_device_count; default 2: measured fastest on "
                          "2 cores; set before JAX starts, else the devices it has)")
+    ap.add_argument("--cpu-async-dispatch", action="store_true",
+                    help="JAX: dispatch one-device computations to XLA's thread asynchronously "
+                         "(JAX's default). By default they run inline in the calling thread, as "
+                         "torch's do: a one-scene prediction 0.2-0.7 ms faster (NOTES.md)")
     ap.add_argument("--microbatch", type=int, default=None,
                     help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
                          "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")
@@ -1271,6 +1318,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     import jax
 
+    if not args.cpu_async_dispatch:  # read when the CPU backend starts (as XLA_FLAGS)
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     jax_devices, used_xla_flags = [str(d) for d in jax.devices()], os.environ.get("XLA_FLAGS")
     if xla_flags is None:  # the caller's environment as it was (for its later subprocesses)
         os.environ.pop("XLA_FLAGS", None)
@@ -1312,6 +1361,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         meta=dict(argv=list(sys.argv[1:] if argv is None else argv), date=time.strftime("%Y-%m-%d %H:%M:%S"),
                   versions=_versions(), commit=_commit(), platform=platform.platform(), cpu_count=os.cpu_count(),
                   jax_devices=jax_devices, xla_flags=used_xla_flags, glibc_tunables=os.environ.get("GLIBC_TUNABLES"),
+                  jax_cpu_async_dispatch=jax.config.read("jax_cpu_enable_async_dispatch"),
                   torch_threads=args.torch_threads if use_torch else None,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), torch_preloaded=torch_preloaded,
                   quick=args.quick, head=args.head, seed=args.seed, plan=dataclasses.asdict(plan),
@@ -1342,6 +1392,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     lap("consistency + matmul rate")
 
     if "train" in sections:
+        if "jax" in systems:
+            _log("train: jax compiles")
+            systems["jax"].precompile_steps([[make_batch(s, pad_for([x for g in train_sets[b] for x in g]))
+                                              for s in train_sets[b]] for b in plan.train_batches])
         report["train"] = [runner.train(train_sets[b], pad_for([s for g in train_sets[b] for s in g]))
                            for b in plan.train_batches]
         b0 = plan.train_batches[0]

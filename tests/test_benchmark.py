@@ -4,11 +4,14 @@ No assertion on any time (the machine is shared). The official model is measured
 ADAPT_OFFICIAL_REPO names a checkout of the authors' code."""
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
 import subprocess
 import sys
+import types
+import unittest.mock
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +97,7 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
     assert "| measurement" in proc.stdout
     r = json.loads(out.read_text())
     assert len(r["meta"]["jax_devices"]) == 2
+    assert r["meta"]["jax_cpu_async_dispatch"] is False  # one-device calls run inline by default
     e = r["train"][0]["jax"]  # batch 4: 2 scenes per device, 2 microbatches of 1 per device
     assert (e["devices"], e["microbatches"]) == (2, 2)
     systems = ["jax", "torch"] + (["official"] if OFFICIAL else [])
@@ -173,6 +177,19 @@ def test_interleaved_rounds_rotate_and_ratios_pair_the_rounds():
     bm.measure_interleaved(calls, 2, warm=1)  # each timed call right after an untimed one of its own
     assert order == ["jax", "jax", "torch", "torch", "official", "official", "torch", "torch", "official",
                      "official", "jax", "jax"]
+    # warm_s: untimed calls until they have run that long (a fake clock: jax calls take 2 s, official 7 s)
+    clock = [0.0]
+    fake = types.SimpleNamespace(perf_counter=lambda: clock[0])
+    counts = collections.Counter()
+
+    def step(n):
+        counts[n] += 1
+        clock[0] += {"jax": 2.0, "official": 7.0}[n]
+
+    with unittest.mock.patch.object(bm, "time", fake):
+        res = bm.measure_interleaved({n: (lambda n=n: step(n)) for n in ("jax", "official")}, 2, warm=1, warm_s=5.0)
+    assert counts == {"jax": 2 * (3 + 1), "official": 2 * (1 + 1)}  # 3 x 2 s >= 5 s; 1 x 7 s
+    assert res["jax"]["times_s"] == [2.0, 2.0] and res["official"]["times_s"] == [7.0, 7.0]
     entry = {"jax": dict(median_s=1.0, times_s=[1.0, 2.0, 1.0]),
              "official": dict(median_s=4.0, times_s=[3.0, 4.0, 5.0])}
     r = bm._ratios(entry)
