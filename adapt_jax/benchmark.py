@@ -1392,10 +1392,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     lap("consistency + matmul rate")
 
     if "train" in sections:
-        if "jax" in systems:
-            _log("train: jax compiles")
-            systems["jax"].precompile_steps([[make_batch(s, pad_for([x for g in train_sets[b] for x in g]))
-                                              for s in train_sets[b]] for b in plan.train_batches])
+        sets = [[make_batch(s, pad_for([x for g in train_sets[b] for x in g])) for s in train_sets[b]]
+                for b in plan.train_batches]
+        if "interaction" in sections and isinstance(inter_cases, list):
+            sets.append([_interaction_batch(inter_cases, pad if plan.common_pad else None)[1]])
+        _log("train: jax compiles")
+        systems["jax"].precompile_steps(sets)
         report["train"] = [runner.train(train_sets[b], pad_for([s for g in train_sets[b] for s in g]))
                            for b in plan.train_batches]
         b0 = plan.train_batches[0]
@@ -1458,21 +1460,26 @@ def _interaction_cases(plan: Plan, data_dir: Optional[Path]) -> list[Any] | str:
     return cases[:plan.interaction_batch]
 
 
+def _interaction_batch(cases: list[Any], pad: Optional[dict[str, int]]) -> tuple[list[SceneDict], Batch]:
+    """The INTERACTION cases as scene dicts and one batch of the project's collate (to the
+    batch maximum, or to `pad`)."""
+    from adapt_jax import data
+
+    scenes = [scene_dict_from_vectorized(vs) for vs in cases]
+    if pad is None:
+        return scenes, data.collate(cases)
+    spec = data.BucketSpec(agents=(pad["A"],), lanes=(pad["L"],), agent_vectors=(pad["Va"],),
+                           lane_vectors=(pad["Vl"],))
+    return scenes, data.collate(cases, spec)
+
+
 def _interaction(runner: Runner, plan: Plan, cases: list[Any] | str,
                  pad: Optional[dict[str, int]]) -> dict[str, Any]:
     """Train and predict on real INTERACTION cases, batched by the project's collate (to the
     batch maximum, or to `pad`)."""
     if isinstance(cases, str):
         return dict(skipped=cases)
-    from adapt_jax import data
-
-    scenes = [scene_dict_from_vectorized(vs) for vs in cases]
-    if pad is None:
-        batch = data.collate(cases)
-    else:
-        spec = data.BucketSpec(agents=(pad["A"],), lanes=(pad["L"],), agent_vectors=(pad["Va"],),
-                               lane_vectors=(pad["Vl"],))
-        batch = data.collate(cases, spec)
+    scenes, batch = _interaction_batch(cases, pad)
     pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
     same = all(np.array_equal(np.asarray(a), np.asarray(b))
                for a, b in zip(batch.values(), make_batch(scenes, pad).values()))
