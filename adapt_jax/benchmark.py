@@ -747,7 +747,7 @@ class Plan:
     agents: tuple[int, int] = (8, 40)
     lanes: tuple[int, int] = (80, 200)
     distinct_batches: int = 2  # train steps cycle over this many different batches
-    train_repeats: int = 5
+    train_repeats: int = 4  # 5 before the ninth stop: the run then took 302-337 s in slow stretches
     small_train_repeats: int = 5  # for batches of 16 or fewer (7 before the sixth stop)
     train_warmup: int = 1
     round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
