@@ -486,7 +486,7 @@ class JaxSystem:
 
     def feed(self, batch: Batch) -> Batch:
         """`batch` as a timed prediction hands it to the compiled forward. On one device the
-        numpy batch itself: the compiled call copies its leaves in, about 1.2 ms faster for
+        numpy batch itself: the compiled call takes its leaves in, 1.3-1.4 ms faster for
         a one-scene batch than `jax.device_put` of the pytree (benchmark/NOTES.md, ninth
         stop). Sharded batches: `put` (the compiled call was no faster there)."""
         return batch if self._sharding(self.layout(batch.shape["B"])[0])[1] is None else self.put(batch)
