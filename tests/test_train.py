@@ -234,7 +234,9 @@ def test_one_device_and_four_host_devices_agree(tmp_path):
     # Both to 1e-5 of their scale, as the losses and parameters above. The programs differ in
     # float32 reduction order only; the mode probabilities differed by 3.6e-7 to 1.13e-6
     # (plain and kernel models, two kernel builds, two parameter sets), which an absolute 1e-6
-    # did not hold.
+    # did not hold. One device's own noise is as large: the same 8 scenes predicted as two
+    # batches of 4 differed from one batch of 8 by 1.3e-6 (probabilities of scale 1.0, this
+    # test's model and steps; trajectories 1.5e-5 of scale 170).
     for n in ("4",) + (("4kern",) if out["kernels"] is None else ()):  # else: test_kernels.py skips, saying why
         assert out[f"predict_traj_diff_{n}"] <= 1e-5 * out["predict_traj_scale"], out
         assert out[f"predict_prob_diff_{n}"] <= 1e-5 * out["predict_prob_scale"], out
