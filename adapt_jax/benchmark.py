@@ -1392,17 +1392,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     lap("consistency + matmul rate")
 
     if "train" in sections:
-        sets = [[make_batch(s, pad_for([x for g in train_sets[b] for x in g])) for s in train_sets[b]]
-                for b in plan.train_batches]
+        pads = {b: pad_for([s for g in train_sets[b] for s in g]) for b in plan.train_batches}
+        sets = [[make_batch(s, pads[b]) for s in train_sets[b]] for b in plan.train_batches]
+        compile_sets = list(sets)
         if "interaction" in sections and isinstance(inter_cases, list):
-            sets.append([_interaction_batch(inter_cases, pad if plan.common_pad else None)[1]])
+            compile_sets.append([_interaction_batch(inter_cases, pad if plan.common_pad else None)[1]])
         _log("train: jax compiles")
-        systems["jax"].precompile_steps(sets)
-        report["train"] = [runner.train(train_sets[b], pad_for([s for g in train_sets[b] for s in g]))
-                           for b in plan.train_batches]
+        systems["jax"].precompile_steps(compile_sets)
+        report["train"] = [runner.train(train_sets[b], pads[b], batches=batches)
+                           for b, batches in zip(plan.train_batches, sets)]
         b0 = plan.train_batches[0]
-        report["host"] = host_costs(systems["jax"], train_sets[b0][0],
-                                    pad_for([s for g in train_sets[b0] for s in g]), systems.get("torch"),
+        report["host"] = host_costs(systems["jax"], train_sets[b0][0], pads[b0], systems.get("torch"),
                                     systems.get("official"))
         lap("train")
     if "predict" in sections:
