@@ -43,25 +43,26 @@ template <int R>
 inline void exp_rows(float* __restrict s, int64_t Kc, int64_t Kp, float* inv) {
   const int64_t full = Kc / 16 * 16;
   const __mmask16 tail = static_cast<__mmask16>((1u << (Kc - full)) - 1u);
-  for (int r = 0; r < R; ++r) {
-    float* x = s + r * Kp;
-    __m512 vmax = _mm512_set1_ps(-3.0e38f);
-    for (int64_t j = 0; j < full; j += 16) vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(x + j));
-    if (tail) vmax = _mm512_mask_max_ps(vmax, tail, vmax, _mm512_loadu_ps(x + full));
-    const __m512 mx = _mm512_set1_ps(_mm512_reduce_max_ps(vmax));
-    __m512 vsum = _mm512_setzero_ps();
-    for (int64_t j = 0; j < full; j += 16) {
-      const __m512 e = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + j), mx));
-      _mm512_storeu_ps(x + j, e);
-      vsum = _mm512_add_ps(vsum, e);
+  __m512 vmax[R], vsum[R], mx[R];
+  for (int r = 0; r < R; ++r) vmax[r] = _mm512_set1_ps(-3.0e38f), vsum[r] = _mm512_setzero_ps();
+  for (int64_t j = 0; j < full; j += 16)
+    for (int r = 0; r < R; ++r) vmax[r] = _mm512_max_ps(vmax[r], _mm512_loadu_ps(s + r * Kp + j));
+  if (tail)
+    for (int r = 0; r < R; ++r) vmax[r] = _mm512_mask_max_ps(vmax[r], tail, vmax[r], _mm512_loadu_ps(s + r * Kp + full));
+  for (int r = 0; r < R; ++r) mx[r] = _mm512_set1_ps(_mm512_reduce_max_ps(vmax[r]));
+  for (int64_t j = 0; j < full; j += 16)
+    for (int r = 0; r < R; ++r) {
+      const __m512 e = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(s + r * Kp + j), mx[r]));
+      _mm512_storeu_ps(s + r * Kp + j, e);
+      vsum[r] = _mm512_add_ps(vsum[r], e);
     }
-    if (full < Kp) {
-      const __m512 e = _mm512_maskz_mov_ps(tail, exp_neg(_mm512_sub_ps(_mm512_loadu_ps(x + full), mx)));
-      _mm512_storeu_ps(x + full, e);
-      vsum = _mm512_add_ps(vsum, e);
+  if (full < Kp)
+    for (int r = 0; r < R; ++r) {
+      const __m512 e = _mm512_maskz_mov_ps(tail, exp_neg(_mm512_sub_ps(_mm512_loadu_ps(s + r * Kp + full), mx[r])));
+      _mm512_storeu_ps(s + r * Kp + full, e);
+      vsum[r] = _mm512_add_ps(vsum[r], e);
     }
-    inv[r] = 1.f / _mm512_reduce_add_ps(vsum);
-  }
+  for (int r = 0; r < R; ++r) inv[r] = 1.f / _mm512_reduce_add_ps(vsum[r]);
 }
 
 struct Block {
@@ -142,25 +143,23 @@ struct Block {
     }
   }
 
-  // The context of the chunk's rows r .. r + Rn - 1 (all of scene s; qs their scaled
-  // queries) into ctx (T, D).
+  // Head h of the context of the chunk's rows r .. r + Rn - 1 (all of scene s; qs their
+  // scaled queries) into ctx (T, D).
   template <int Rn>
-  void attend(int64_t g, int64_t s, int64_t r, const float* qs, float* ctx, std::vector<float>& sc) {
+  void attend(int64_t g, int64_t s, int64_t h, int64_t r, const float* qs, float* ctx, std::vector<float>& sc) {
     const Ranges& R = ranges[g];
     const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
-    for (int64_t h = 0; h < H; ++h) {
-      alignas(64) float qh[Rn * 16];
-      for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
-      const float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s];
-      const float* vv = vr.get() + ((g * H + h) * width + R.col[s]) * 16;
-      dots<Rn>(qh, kt, Kp, sc.data());
-      float inv[Rn];
-      exp_rows<Rn>(sc.data(), Kc, Kp, inv);
-      __m512 o[Rn];
-      weighted_rows<Rn>(sc.data(), Kp, vv, Kc, o);
-      for (int i = 0; i < Rn; ++i)
-        _mm512_storeu_ps(ctx + (r + i) * D + h * 16, _mm512_mul_ps(o[i], _mm512_set1_ps(inv[i])));
-    }
+    alignas(64) float qh[Rn * 16];
+    for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
+    const float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s];
+    const float* vv = vr.get() + ((g * H + h) * width + R.col[s]) * 16;
+    dots<Rn>(qh, kt, Kp, sc.data());
+    float inv[Rn];
+    exp_rows<Rn>(sc.data(), Kc, Kp, inv);
+    __m512 o[Rn];
+    weighted_rows<Rn>(sc.data(), Kp, vv, Kc, o);
+    for (int i = 0; i < Rn; ++i)
+      _mm512_storeu_ps(ctx + (r + i) * D + h * 16, _mm512_mul_ps(o[i], _mm512_set1_ps(inv[i])));
   }
 
   // Phase 2: query rows [i0, i1) of group g, from their projection to the block's output.
@@ -179,13 +178,15 @@ struct Block {
       while (e < T && qsc[i0 + e] == s) ++e;
       if (s >= 0 && s < scenes && R.k1[s] > R.k0[s]) {
         sc.resize(kTile * pad16(R.k1[s] - R.k0[s]));
-        int64_t r = t;
-        for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, r, qs.data(), ctx.data(), sc);
-        switch (e - r) {
-          case 3: attend<3>(g, s, r, qs.data(), ctx.data(), sc); break;
-          case 2: attend<2>(g, s, r, qs.data(), ctx.data(), sc); break;
-          case 1: attend<1>(g, s, r, qs.data(), ctx.data(), sc); break;
-          default: break;
+        for (int64_t h = 0; h < H; ++h) {  // a head's keys and values stay in L1 across the rows
+          int64_t r = t;
+          for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, h, r, qs.data(), ctx.data(), sc);
+          switch (e - r) {
+            case 3: attend<3>(g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 2: attend<2>(g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 1: attend<1>(g, s, h, r, qs.data(), ctx.data(), sc); break;
+            default: break;
+          }
         }
       }
       t = e;
@@ -194,21 +195,21 @@ struct Block {
     for (int64_t t = 0; t < T; ++t) {
       float* row = y.data() + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[Bo][i]) + xs[t * D + i];
-      layer_norm_row(row, row, D, w[N1s], w[N1b], kEps, false);
     }
+    layer_norm_all(y.data(), D, T, D, w[N1s], w[N1b], kEps, false);
     matmul(y.data(), D, T, D, w[W1], D, hmid.data(), D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = hmid.data() + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] += w[B1][i];
-      layer_norm_row(row, row, D, w[Nfs], w[Nfb], kEps, true);
     }
+    layer_norm_all(hmid.data(), D, T, D, w[Nfs], w[Nfb], kEps, true);
     float* o = out + (g * nQ + i0) * D;
     matmul(hmid.data(), D, T, D, w[W2], D, o, D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = o + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[B2][i]) + y[t * D + i];
-      layer_norm_row(row, row, D, w[N2s], w[N2b], kEps, false);
     }
+    layer_norm_all(o, D, T, D, w[N2s], w[N2b], kEps, false);
   }
 };
 

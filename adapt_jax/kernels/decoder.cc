@@ -26,6 +26,17 @@ using namespace adapt;
 constexpr int64_t kAgents = 4;  // agents per chunk
 constexpr float kEps = 1e-5f;
 
+// sum_i (w[i] + b[i]) * x[i], i < n: a generated weight row plus its bias, times x.
+inline float dot_sum(const float* w, const float* b, const float* x, int64_t n) {
+  __m512 acc = _mm512_setzero_ps();
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 m = n - i >= 16 ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << (n - i)) - 1u);
+    acc = _mm512_fmadd_ps(_mm512_add_ps(_mm512_maskz_loadu_ps(m, w + i), _mm512_maskz_loadu_ps(m, b + i)),
+                          _mm512_maskz_loadu_ps(m, x + i), acc);
+  }
+  return _mm512_reduce_add_ps(acc);
+}
+
 // A residual MLP: a (in, M), norm, b (M + in, out).
 struct Mlp {
   const float *a, *ba, *s, *sb, *b, *bb;
@@ -47,8 +58,8 @@ struct Decoder {
     for (int64_t r = 0; r < rows; ++r) {
       float* row = h.data() + r * m.M;
       for (int64_t i = 0; i < m.M; ++i) row[i] += m.ba[i];
-      layer_norm_row(row, row, m.M, m.s, m.sb, kEps, true);
     }
+    layer_norm_all(h.data(), m.M, rows, m.M, m.s, m.sb, kEps, true);
     matmul_any(h.data(), m.M, rows, m.M, m.b, m.out, y, m.out);
     matmul_any(x, m.in, rows, m.in, m.b + m.M * m.out, m.out, z.data(), m.out);
     for (int64_t r = 0; r < rows; ++r)
@@ -66,8 +77,8 @@ struct Decoder {
       const float* fr = hf.data() + (r / K) * M;
       for (int64_t i = 0; i < M; ++i)
         row[i] = (m.ba[i] + fr[i]) + (ek[0] * m.a[F * M + i] + ek[1] * m.a[(F + 1) * M + i]);
-      layer_norm_row(row, row, M, m.s, m.sb, kEps, true);
     }
+    layer_norm_all(h.data(), M, R, M, m.s, m.sb, kEps, true);
     matmul_any(h.data(), M, R, M, m.b, O, yh.data(), O);  // ((b + h W[:M]) + f W[M:M+F]) + e W[M+F:]
     matmul_any(f, F, A, F, m.b + M * O, O, yf.data(), O);
     for (int64_t r = 0; r < R; ++r) {
@@ -96,19 +107,11 @@ struct Decoder {
       for (int64_t a = 0; a < A; ++a) {
         float hh[64], out[64];
         const float* fa = f.data() + a * F;
-        for (int64_t o = 0; o < E; ++o) {
-          const float* W = W1.data() + (a * E + o) * F;
-          float s = 0.f;
-          for (int64_t i = 0; i < F; ++i) s += (W[i] + bw1[o * F + i]) * fa[i];
-          hh[o] = s + (b1[a * E + o] + bb1[o]);
-        }
-        layer_norm_row(hh, hh, E, n1s, n1b, kEps, true);
-        for (int64_t o = 0; o < E; ++o) {
-          const float* W = W2.data() + (a * E + o) * E;
-          float s = 0.f;
-          for (int64_t i = 0; i < E; ++i) s += (W[i] + bw2[o * E + i]) * hh[i];
-          out[o] = s + (b2[a * E + o] + bb2[o]);
-        }
+        for (int64_t o = 0; o < E; ++o)
+          hh[o] = dot_sum(W1.data() + (a * E + o) * F, bw1 + o * F, fa, F) + (b1[a * E + o] + bb1[o]);
+        layer_norm_rows<1>(hh, E, E, n1s, n1b, kEps, true);
+        for (int64_t o = 0; o < E; ++o)
+          out[o] = dot_sum(W2.data() + (a * E + o) * E, bw2 + o * E, hh, E) + (b2[a * E + o] + bb2[o]);
         std::memcpy(e.data() + a * E, out, E * sizeof(float));
       }
     } else {

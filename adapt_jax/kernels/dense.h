@@ -145,6 +145,61 @@ inline float layer_norm_row(const float* x, float* out, int64_t D, const float* 
   return rstd;
 }
 
+// layer_norm_row for R rows of ld floats at once, in place, their reductions interleaved
+// so that each row's chains of adds overlap the others'; a last block of fewer than 16
+// columns is masked. The mean, variance and scale are layer_norm_row's; relu keeps NaN,
+// as there.
+template <int R>
+inline void layer_norm_rows(float* __restrict x, int64_t ld, int64_t D, const float* g, const float* b, float eps,
+                            bool relu) {
+  const int64_t full = D / 16 * 16;
+  const __mmask16 tail = static_cast<__mmask16>((1u << (D - full)) - 1u);
+  __m512 acc[R], mv[R];
+  float rstd[R];
+  for (int r = 0; r < R; ++r) acc[r] = _mm512_setzero_ps();
+  for (int64_t j = 0; j < full; j += 16)
+    for (int r = 0; r < R; ++r) acc[r] = _mm512_add_ps(acc[r], _mm512_loadu_ps(x + r * ld + j));
+  if (tail)
+    for (int r = 0; r < R; ++r) acc[r] = _mm512_add_ps(acc[r], _mm512_maskz_loadu_ps(tail, x + r * ld + full));
+  for (int r = 0; r < R; ++r) mv[r] = _mm512_set1_ps(_mm512_reduce_add_ps(acc[r]) / D), acc[r] = _mm512_setzero_ps();
+  for (int64_t j = 0; j < full; j += 16)
+    for (int r = 0; r < R; ++r) {
+      const __m512 c = _mm512_sub_ps(_mm512_loadu_ps(x + r * ld + j), mv[r]);
+      acc[r] = _mm512_fmadd_ps(c, c, acc[r]);
+    }
+  if (tail)
+    for (int r = 0; r < R; ++r) {
+      const __m512 c = _mm512_maskz_sub_ps(tail, _mm512_maskz_loadu_ps(tail, x + r * ld + full), mv[r]);
+      acc[r] = _mm512_fmadd_ps(c, c, acc[r]);
+    }
+  for (int r = 0; r < R; ++r) rstd[r] = 1.f / std::sqrt(_mm512_reduce_add_ps(acc[r]) / D + eps);
+  const __m512 zero = _mm512_setzero_ps();
+  for (int64_t j = 0; j < D; j += 16) {
+    const __mmask16 m = j < full ? static_cast<__mmask16>(0xFFFF) : tail;
+    const __m512 gj = _mm512_maskz_loadu_ps(m, g + j), bj = _mm512_maskz_loadu_ps(m, b + j);
+    for (int r = 0; r < R; ++r) {
+      float* p = x + r * ld + j;
+      __m512 o = _mm512_fmadd_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, p), mv[r]),
+                                 _mm512_mul_ps(_mm512_set1_ps(rstd[r]), gj), bj);
+      if (relu) o = _mm512_max_ps(zero, o);  // NaN (the second operand) stays NaN
+      _mm512_mask_storeu_ps(p, m, o);
+    }
+  }
+}
+
+// layer_norm_rows over T rows in groups of 4.
+inline void layer_norm_all(float* x, int64_t ld, int64_t T, int64_t D, const float* g, const float* b, float eps,
+                           bool relu) {
+  int64_t t = 0;
+  for (; t + 4 <= T; t += 4) layer_norm_rows<4>(x + t * ld, ld, D, g, b, eps, relu);
+  switch (T - t) {
+    case 3: layer_norm_rows<3>(x + t * ld, ld, D, g, b, eps, relu); break;
+    case 2: layer_norm_rows<2>(x + t * ld, ld, D, g, b, eps, relu); break;
+    case 1: layer_norm_rows<1>(x + t * ld, ld, D, g, b, eps, relu); break;
+    default: break;
+  }
+}
+
 // Phases of chunks: every chunk of phase p may start once all of phase p - 1 are done. The
 // calling thread and the helper threads claim chunks from shared counters, so a call never
 // waits for a helper that has not started: one that comes late finds nothing left. The

@@ -75,8 +75,8 @@ struct Subgraph {
           const float* tr = table.data() + sg[t] * Ml;
           for (int64_t i = 0; i < Ml; ++i) row[i] = (row[i] + b1[i]) + tr[i];
         }
-        layer_norm_row(row, row, Ml, weight(l, 2), weight(l, 3), kEps, true);
       }
+      layer_norm_all(hid.data(), Ml, T, Ml, weight(l, 2), weight(l, 3), kEps, true);
       matmul(hid.data(), Ml, T, Ml, weight(l, 4), H, h.data(), H);
       const float* b2 = weight(l, 5);
       std::fill(top.begin(), top.end(), -INFINITY);
