@@ -194,16 +194,21 @@ def _rows(counts: np.ndarray, n: int) -> np.ndarray:
                      for c in counts]).astype(np.int32)
 
 
-@pytest.mark.parametrize("hidden, heads", [(128, 8), (32, 2)])
-def test_fused_attention_block_matches_the_flax_block(hidden, heads):
-    # 2 groups of 3 scenes: a scene without keys, one without queries, unused rows at the end;
-    # 41 query rows (off the kernel's 18-row chunks and 4-row tiles), 23 keys (off 16)
+# 2 groups of 3 scenes: a scene without keys, one without queries, unused rows at the end.
+# "few": 41 query rows (off the kernel's 18-row chunks and 4-row tiles), 23 keys (off 16);
+# "many": 320 query rows, whose chunks of 16 or 32 rows take the 16-query path (attend16),
+# runs of a scene off 16, keys off its 8-key steps.
+ROW_LAYOUTS = {"few": (np.array([[9, 20, 7], [15, 0, 12]]), np.array([[8, 0, 11], [5, 9, 4]]), 41, 23),
+               "many": (np.array([[150, 9, 140], [0, 300, 17]]), np.array([[37, 3, 150], [5, 0, 64]]), 320, 200)}
+
+
+@pytest.mark.parametrize("hidden, heads, layout", [(128, 8, "few"), (32, 2, "few"), (128, 8, "many")])
+def test_fused_attention_block_matches_the_flax_block(hidden, heads, layout):
     from adapt_jax.model.attention import AttentionBlock
     from adapt_jax.model.interaction import PackedRows
 
     rng = np.random.default_rng(6)
-    qc, kc = np.array([[9, 20, 7], [15, 0, 12]]), np.array([[8, 0, 11], [5, 9, 4]])
-    nq, nk = 41, 23
+    qc, kc, nq, nk = ROW_LAYOUTS[layout]
     q_scene, k_scene = _rows(qc, nq), _rows(kc, nk)
     slot = lambda ids: jnp.asarray(np.tile(np.arange(ids.shape[1], dtype=np.int32), (2, 1)))  # noqa: E731
     rows = (PackedRows(jnp.asarray(q_scene), slot(q_scene), 3, nq), PackedRows(jnp.asarray(k_scene), slot(k_scene), 3, nk))
@@ -227,6 +232,44 @@ def test_fused_attention_block_matches_the_flax_block(hidden, heads):
     _close(out, out0)
     _close(grads, grads0)  # the fused forward's gradient is the flax path's
     np.testing.assert_array_equal(np.isfinite(np.asarray(out)), True)
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+def test_fused_interaction_matches_the_blocks_one_by_one(depth):
+    # the whole iterative schedule in one call (each block's keys projected by the chunks of
+    # the block before it) against its blocks as separate fused calls (whose gradients are the
+    # flax blocks', test above), values and gradients. 2 groups of 3 scenes, one without
+    # lanes, lanes long enough for the 16-query path, unused rows at the end.
+    from adapt_jax.model.interaction import InteractionModule, PackedRows
+
+    rng = np.random.default_rng(9)
+    ac, lc = np.array([[7, 20, 3], [12, 1, 9]]), np.array([[140, 0, 30], [9, 40, 66]])
+    na, nl = 36, 180
+    a_scene, l_scene = _rows(ac, na), _rows(lc, nl)
+    slot = lambda ids: jnp.asarray(np.tile(np.arange(ids.shape[1], dtype=np.int32), (2, 1)))  # noqa: E731
+    rows = (PackedRows(jnp.asarray(a_scene), slot(a_scene), 3, na), PackedRows(jnp.asarray(l_scene), slot(l_scene), 3, nl))
+    agents = jnp.asarray(rng.standard_normal((2, na, 128)), jnp.float32)
+    lanes = jnp.asarray(rng.standard_normal((2, nl, 128)), jnp.float32)
+    fused, blocks = (InteractionModule(128, 8, depth, 0.1, kernels=True, fused=f) for f in (True, False))
+    params = blocks.init(jax.random.PRNGKey(0), agents, lanes, *rows, True)["params"]
+    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
+    ga, gl = (jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in (agents, lanes))
+
+    def value_and_grads(module, deterministic=True):
+        def loss(params, agents, lanes):
+            out = module.apply({"params": params}, agents, lanes, *rows, deterministic)
+            return (out[0] * ga).sum() + (out[1] * gl).sum(), out
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, agents, lanes)
+
+    text = jax.jit(lambda p: fused.apply({"params": p}, agents, lanes, *rows, True)).lower(params).as_text()
+    assert text.count("AdaptInteractionInfer") == 1 and "AdaptBlockInfer" not in text
+    (_, out), grads = value_and_grads(fused)
+    (_, out0), grads0 = value_and_grads(blocks)
+    assert min(float(jnp.abs(o).max()) for o in out0) > 0.5
+    _close(out, out0, rel=1e-6)  # the same products and sums, row by row
+    _close(grads, grads0)
+    np.testing.assert_array_equal(np.isfinite(np.asarray(out[0])), True)
 
 
 @pytest.mark.parametrize("hidden, columns", [(128, None), (128, (118, 128)), (32, (0, 10))])

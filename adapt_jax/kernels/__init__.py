@@ -52,7 +52,7 @@ SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnR
            "attention.cc": ((), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
                                  "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",)),
-           "block.cc": ((), ("AdaptBlockInfer",)),
+           "block.cc": ((), ("AdaptBlockInfer", "AdaptInteractionInfer")),
            "subgraph.cc": ((), ("AdaptSubgraphInfer",)),
            "decoder.cc": ((), ("AdaptDecoderInfer",))}
 
@@ -310,14 +310,29 @@ def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_s
     the block's parameters (`BLOCK_WEIGHTS`), x (G, nQ, D) the query rows, kv (G, nK, D) the
     key rows, q_scene (G, nQ) and k_scene (G, nK) int32 their scenes in the group (ascending;
     ids >= `scenes` are unused rows) -> (G, nQ, D). Not differentiable by itself."""
-    def get(path):
-        node = params
-        for name in path.split("/"):
-            node = node[name]
-        return node
-
     return _ffi_call("AdaptBlockInfer", jax.ShapeDtypeStruct(x.shape, x.dtype), x, kv, q_scene, k_scene,
-                     *(get(p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes), threads=np.int64(call_threads()))
+                     *(_get(params, p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes),
+                     threads=np.int64(call_threads()))
+
+
+def interaction(blocks, agents: jax.Array, lanes: jax.Array, a_scene: jax.Array, l_scene: jax.Array,
+                scenes: int) -> tuple[jax.Array, jax.Array]:
+    """The forward pass of `adapt_jax.model.interaction.InteractionModule` in its iterative
+    order on packed rows without dropout, in one C++ call (each block's keys are projected
+    by the chunks of the block before it, which wrote their rows): blocks the blocks'
+    parameters in schedule order (LA, LL, AL, AA per round), agents (G, nA, D), lanes (G, nL,
+    D), a_scene (G, nA) and l_scene (G, nL) int32 their scenes (as in `attention_block`) ->
+    (agents, lanes) after the last block. Not differentiable by itself."""
+    weights = [_get(p, path) for p in blocks for path in BLOCK_WEIGHTS]
+    out = (jax.ShapeDtypeStruct(agents.shape, agents.dtype), jax.ShapeDtypeStruct(lanes.shape, lanes.dtype))
+    return tuple(_ffi_call("AdaptInteractionInfer", out, agents, lanes, a_scene, l_scene, *weights,
+                           scenes=np.int64(scenes), threads=np.int64(call_threads())))
+
+
+def _get(params, path: str):
+    for name in path.split("/"):
+        params = params[name]
+    return params
 
 
 def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,

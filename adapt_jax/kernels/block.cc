@@ -1,4 +1,4 @@
-// The forward pass of one attention block of adapt_jax/model/attention.py on packed rows
+// The forward pass of adapt_jax/model/attention.py's attention block on packed rows
 // (model.cpu_kernels, inference), fused into one call whose chunks the process's helper
 // threads share (dense.h):
 //   q = x Wq + bq, k = kv Wk, v = kv Wv + bv (heads of 16), every query attends to every
@@ -7,6 +7,11 @@
 // Phase 1 projects the keys and values (chunks of key rows), phase 2 runs everything else
 // on chunks of query rows, which need no other query row. Rows without keys (unused pack
 // rows, scenes without keys) get a zero context, as in the training kernels.
+//
+// The interaction module's iterative schedule (LA, LL, AL, AA, `depth` times) in one call:
+// each block's keys are the rows the block before it wrote, so each query chunk also
+// projects the next block's keys and values from the rows it has just written, and a block
+// waits only for the one before it (one phase per block, and one for the first keys).
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
@@ -65,25 +70,116 @@ inline void exp_rows(float* __restrict s, int64_t Kc, int64_t Kp, float* inv) {
   for (int r = 0; r < R; ++r) inv[r] = 1.f / _mm512_reduce_add_ps(vsum[r]);
 }
 
-struct Block {
-  int64_t G, nQ, nK, D, H, scenes, width;  // width: padded key columns per group
-  const float *x, *kv;
-  const int32_t *q_scene, *k_scene;
-  const float* w[kWeights];
-  float* out;
-  std::vector<Ranges> ranges;
-  std::unique_ptr<float[]> kT, vr;  // (G, H, 16 * width) per-scene (16, Kp) blocks; (G, H, width, 16)
+inline int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
 
-  static int64_t pad16(int64_t n) { return (n + 15) / 16 * 16; }
+// r[i] = row i of a 16 x 16 block -> r[j] = its column j.
+inline void transpose16(__m512* r) {
+  __m512 t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 16; i += 4) {
+    r[i] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+    r[i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+    r[i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+    r[i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+  }
+  for (int i = 0; i < 4; ++i) {
+    t[i] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0x88);
+    t[i + 4] = _mm512_shuffle_f32x4(r[i], r[i + 4], 0xdd);
+    t[i + 8] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0x88);
+    t[i + 12] = _mm512_shuffle_f32x4(r[i + 8], r[i + 12], 0xdd);
+  }
+  for (int i = 0; i < 4; ++i) {
+    r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
+    r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
+    r[i + 4] = _mm512_shuffle_f32x4(t[i + 4], t[i + 12], 0x88);
+    r[i + 12] = _mm512_shuffle_f32x4(t[i + 4], t[i + 12], 0xdd);
+  }
+}
+
+// Scores of NK keys (kr: their rows of 16 features) against 16 queries at once (qT[d]: the
+// queries' feature d in the lanes) into st (NK, 16), the queries' running max in m; each
+// score sums over d in the order dots() does.
+template <int NK>
+inline void score_keys(const __m512* qT, const float* __restrict kr, float* __restrict st, __m512& m) {
+  __m512 acc[NK];
+  for (int j = 0; j < NK; ++j) acc[j] = _mm512_setzero_ps();
+  for (int d = 0; d < 16; ++d)
+    for (int j = 0; j < NK; ++j) acc[j] = _mm512_fmadd_ps(_mm512_set1_ps(kr[j * 16 + d]), qT[d], acc[j]);
+  for (int j = 0; j < NK; ++j) {
+    _mm512_storeu_ps(st + 16 * j, acc[j]);
+    m = _mm512_max_ps(m, acc[j]);
+  }
+}
+
+// One head's context of 16 query rows (q: the first one's 16 features of the head, rows ld
+// apart) attending to Kc keys and values (kr, vr: rows of 16), into out (rows ld apart),
+// with the queries in the vector lanes: no reduction across lanes, and every product of the
+// softmax pass and the weighted sum a full vector. st: (Kc, 16) scratch.
+inline void attend16(const float* q, int64_t ld, const float* __restrict kr, const float* __restrict vr, int64_t Kc,
+                     float* __restrict st, float* out) {
+  __m512 qT[16];
+  for (int i = 0; i < 16; ++i) qT[i] = _mm512_loadu_ps(q + i * ld);
+  transpose16(qT);
+  __m512 m = _mm512_set1_ps(-3.0e38f);
+  int64_t k = 0;
+  for (; k + 8 <= Kc; k += 8) score_keys<8>(qT, kr + 16 * k, st + 16 * k, m);
+  switch (Kc - k) {
+    case 7: score_keys<7>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 6: score_keys<6>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 5: score_keys<5>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 4: score_keys<4>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 3: score_keys<3>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 2: score_keys<2>(qT, kr + 16 * k, st + 16 * k, m); break;
+    case 1: score_keys<1>(qT, kr + 16 * k, st + 16 * k, m); break;
+    default: break;
+  }
+  __m512 l0 = _mm512_setzero_ps(), l1 = _mm512_setzero_ps();
+  for (k = 0; k + 2 <= Kc; k += 2) {
+    const __m512 e0 = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(st + 16 * k), m));
+    const __m512 e1 = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(st + 16 * k + 16), m));
+    _mm512_storeu_ps(st + 16 * k, e0);
+    _mm512_storeu_ps(st + 16 * k + 16, e1);
+    l0 = _mm512_add_ps(l0, e0), l1 = _mm512_add_ps(l1, e1);
+  }
+  if (k < Kc) {
+    const __m512 e0 = exp_neg(_mm512_sub_ps(_mm512_loadu_ps(st + 16 * k), m));
+    _mm512_storeu_ps(st + 16 * k, e0);
+    l0 = _mm512_add_ps(l0, e0);
+  }
+  __m512 o[16];
+  for (int d = 0; d < 16; ++d) o[d] = _mm512_setzero_ps();
+  for (k = 0; k < Kc; ++k) {
+    const __m512 p = _mm512_loadu_ps(st + 16 * k);
+    for (int d = 0; d < 16; ++d) o[d] = _mm512_fmadd_ps(_mm512_set1_ps(vr[16 * k + d]), p, o[d]);
+  }
+  const __m512 inv = _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(l0, l1));
+  for (int d = 0; d < 16; ++d) o[d] = _mm512_mul_ps(o[d], inv);
+  transpose16(o);
+  for (int i = 0; i < 16; ++i) _mm512_storeu_ps(out + i * ld, o[i]);
+}
+
+
+// The keys and values of one block: per group, each scene's keys transposed into a (16, Kp)
+// block per head (for tiles of a few query rows), and its keys and values as (Kp, 16) rows
+// per head (Kp: the scene's keys padded to 16 columns).
+struct Keys {
+  int64_t G = 0, nK = 0, H = 0, scenes = 0, width = 0;  // width: padded key columns per group
+  const int32_t* k_scene = nullptr;                      // (G, nK)
+  std::vector<Ranges> ranges;
+  std::unique_ptr<float[]> kT, kr, vr;  // (G, H, 16 * width); (G, H, width, 16) twice
 
   // The scenes' key ranges and the scratch; false when the scene ids do not ascend.
-  bool index() {
+  bool index(int64_t G_, int64_t nK_, int64_t H_, int64_t scenes_, const int32_t* k_scene_) {
+    G = G_, nK = nK_, H = H_, scenes = scenes_, k_scene = k_scene_;
     ranges.resize(G);
     width = 0;
     for (int64_t g = 0; g < G; ++g) {
       Ranges& R = ranges[g];
       for (auto* v : {&R.k0, &R.k1, &R.col}) v->assign(scenes, 0);
-      const int32_t *qs = q_scene + g * nQ, *ks = k_scene + g * nK;
+      const int32_t* ks = k_scene + g * nK;
       int64_t k = 0, col = 0;
       for (int64_t s = 0; s < scenes; ++s) {
         R.k0[s] = k, R.col[s] = col;
@@ -93,13 +189,12 @@ struct Block {
       }
       for (; k < nK; ++k)
         if (ks[k] >= 0 && ks[k] < scenes) return false;
-      for (int64_t q = 1; q < nQ; ++q)
-        if (qs[q] < qs[q - 1]) return false;
       width = std::max(width, col);
     }
     // uninitialized but for the key blocks' padding columns (their scores must be finite);
-    // no value row past a scene's keys is read
+    // no key or value row past a scene's keys is read
     kT.reset(new float[G * H * 16 * width]);
+    kr.reset(new float[G * H * width * 16]);
     vr.reset(new float[G * H * width * 16]);
     for (int64_t g = 0; g < G; ++g)
       for (int64_t s = 0; s < scenes; ++s) {
@@ -114,13 +209,13 @@ struct Block {
     return true;
   }
 
-  // Phase 1: keys and values of key rows [j0, j1) of group g into their scene's blocks.
-  void keys(int64_t g, int64_t j0, int64_t j1) {
-    const int64_t T = j1 - j0;
+  // Keys and values of key rows [j0, j1) of group g (src: its (nK, D) rows) into their
+  // scene's blocks, with the consuming block's Wk, Wv and bv.
+  void project(int64_t g, int64_t j0, int64_t j1, const float* src, const float* const* w) {
+    const int64_t T = j1 - j0, D = H * 16;
     std::vector<float> kp(T * D), vp(T * D);
-    const float* src = kv + (g * nK + j0) * D;
-    matmul(src, D, T, D, w[Wk], D, kp.data(), D);
-    matmul(src, D, T, D, w[Wv], D, vp.data(), D);
+    matmul(src + j0 * D, D, T, D, w[Wk], D, kp.data(), D);
+    matmul(src + j0 * D, D, T, D, w[Wv], D, vp.data(), D);
     const Ranges& R = ranges[g];
     const int32_t* ks = k_scene + g * nK;
     for (int64_t t = 0; t < T;) {  // runs of rows of one scene: consecutive key columns
@@ -134,25 +229,43 @@ struct Block {
           for (int d = 0; d < 16; ++d)
             for (int64_t i = t; i < e; ++i) kt[d * Kp + i - t] = kp[i * D + h * 16 + d];
           const __m512 bias = _mm512_loadu_ps(w[Bv] + h * 16);
-          float* vv = vr.get() + ((g * H + h) * width + R.col[s] + c0) * 16;
-          for (int64_t i = t; i < e; ++i)
-            _mm512_storeu_ps(vv + (i - t) * 16, _mm512_add_ps(_mm512_loadu_ps(vp.data() + i * D + h * 16), bias));
+          const int64_t at = ((g * H + h) * width + R.col[s] + c0) * 16;
+          for (int64_t i = t; i < e; ++i) {
+            _mm512_storeu_ps(kr.get() + at + (i - t) * 16, _mm512_loadu_ps(kp.data() + i * D + h * 16));
+            _mm512_storeu_ps(vr.get() + at + (i - t) * 16,
+                             _mm512_add_ps(_mm512_loadu_ps(vp.data() + i * D + h * 16), bias));
+          }
         }
       }
       t = e;
     }
   }
+};
+
+// Whether each group's (G, n) scene ids ascend.
+inline bool ascending(const int32_t* scene, int64_t G, int64_t n) {
+  for (int64_t g = 0; g < G; ++g)
+    for (int64_t q = 1; q < n; ++q)
+      if (scene[g * n + q] < scene[g * n + q - 1]) return false;
+  return true;
+}
+
+// One block's query side: its weights (kWeights arrays of D or D x D floats).
+struct Block {
+  int64_t D, H;
+  const float* w[kWeights];
 
   // Head h of the context of the chunk's rows r .. r + Rn - 1 (all of scene s; qs their
   // scaled queries) into ctx (T, D).
   template <int Rn>
-  void attend(int64_t g, int64_t s, int64_t h, int64_t r, const float* qs, float* ctx, std::vector<float>& sc) {
-    const Ranges& R = ranges[g];
+  void attend(const Keys& K, int64_t g, int64_t s, int64_t h, int64_t r, const float* qs, float* ctx,
+              std::vector<float>& sc) const {
+    const Ranges& R = K.ranges[g];
     const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
     alignas(64) float qh[Rn * 16];
     for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
-    const float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s];
-    const float* vv = vr.get() + ((g * H + h) * width + R.col[s]) * 16;
+    const float* kt = K.kT.get() + (g * H + h) * 16 * K.width + 16 * R.col[s];
+    const float* vv = K.vr.get() + ((g * H + h) * K.width + R.col[s]) * 16;
     dots<Rn>(qh, kt, Kp, sc.data());
     float inv[Rn];
     exp_rows<Rn>(sc.data(), Kc, Kp, inv);
@@ -162,29 +275,36 @@ struct Block {
       _mm512_storeu_ps(ctx + (r + i) * D + h * 16, _mm512_mul_ps(o[i], _mm512_set1_ps(inv[i])));
   }
 
-  // Phase 2: query rows [i0, i1) of group g, from their projection to the block's output.
-  void queries(int64_t g, int64_t i0, int64_t i1) {
+  // Query rows [i0, i1) of group g (x its (nQ, D) rows, q_scene their scenes), from their
+  // projection to the block's output rows in out (which may be x: a chunk reads its rows
+  // before it writes them).
+  void queries(const Keys& K, const int32_t* q_scene, const float* x, float* out, int64_t i0, int64_t i1,
+               int64_t g) const {
     const int64_t T = i1 - i0;
-    const float* xs = x + (g * nQ + i0) * D;
+    const float* xs = x + i0 * D;
     std::vector<float> qs(T * D), ctx(T * D, 0.f), y(T * D), hmid(T * D), sc;
     matmul(xs, D, T, D, w[Wq], D, qs.data(), D);
     for (int64_t t = 0; t < T; ++t)
       for (int64_t i = 0; i < D; ++i) qs[t * D + i] = (qs[t * D + i] + w[Bq][i]) * 0.25f;
-    const Ranges& R = ranges[g];
-    const int32_t* qsc = q_scene + g * nQ;
+    const Ranges& R = K.ranges[g];
     for (int64_t t = 0; t < T;) {  // runs of rows of one scene
-      const int64_t s = qsc[i0 + t];
+      const int64_t s = q_scene[i0 + t];
       int64_t e = t + 1;
-      while (e < T && qsc[i0 + e] == s) ++e;
-      if (s >= 0 && s < scenes && R.k1[s] > R.k0[s]) {
-        sc.resize(kTile * pad16(R.k1[s] - R.k0[s]));
+      while (e < T && q_scene[i0 + e] == s) ++e;
+      if (s >= 0 && s < K.scenes && R.k1[s] > R.k0[s]) {
+        const int64_t Kc = R.k1[s] - R.k0[s];
+        sc.resize(std::max(kTile * pad16(Kc), 16 * Kc));
         for (int64_t h = 0; h < H; ++h) {  // a head's keys and values stay in L1 across the rows
+          const int64_t at = ((g * H + h) * K.width + R.col[s]) * 16;
           int64_t r = t;
-          for (; r + kTile <= e; r += kTile) attend<kTile>(g, s, h, r, qs.data(), ctx.data(), sc);
+          for (; r + 16 <= e; r += 16)
+            attend16(qs.data() + r * D + h * 16, D, K.kr.get() + at, K.vr.get() + at, Kc, sc.data(),
+                     ctx.data() + r * D + h * 16);
+          for (; r + kTile <= e; r += kTile) attend<kTile>(K, g, s, h, r, qs.data(), ctx.data(), sc);
           switch (e - r) {
-            case 3: attend<3>(g, s, h, r, qs.data(), ctx.data(), sc); break;
-            case 2: attend<2>(g, s, h, r, qs.data(), ctx.data(), sc); break;
-            case 1: attend<1>(g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 3: attend<3>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 2: attend<2>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 1: attend<1>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
             default: break;
           }
         }
@@ -203,7 +323,7 @@ struct Block {
       for (int64_t i = 0; i < D; ++i) row[i] += w[B1][i];
     }
     layer_norm_all(hmid.data(), D, T, D, w[Nfs], w[Nfb], kEps, true);
-    float* o = out + (g * nQ + i0) * D;
+    float* o = out + i0 * D;
     matmul(hmid.data(), D, T, D, w[W2], D, o, D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = o + t * D;
@@ -220,19 +340,41 @@ inline int64_t chunk_rows(int64_t rows, int64_t threads, int64_t most) {
   return std::min(most, std::max<int64_t>(6, (share + 5) / 6 * 6));
 }
 
-void run(Block& b, int64_t threads) {
-  const int64_t kr = chunk_rows(b.nK, threads, kKeyChunk), qr = chunk_rows(b.nQ, threads, kQueryChunk);
-  const int64_t kchunks = (b.nK + kr - 1) / kr, qchunks = (b.nQ + qr - 1) / qr;
-  const int64_t totals[2] = {b.G * kchunks, b.G * qchunks};
-  Team::run(threads, 2, totals, [&b, kchunks, qchunks, kr, qr](int phase, int64_t c) {
-    if (phase == 0) {
-      const int64_t g = c / kchunks, j0 = c % kchunks * kr;
-      b.keys(g, j0, std::min(b.nK, j0 + kr));
-    } else {
-      const int64_t g = c / qchunks, i0 = c % qchunks * qr;
-      b.queries(g, i0, std::min(b.nQ, i0 + qr));
+// Query chunks: whole blocks of 16 rows (attend16) from 64 rows on (32 once every thread
+// gets four such chunks), else chunk_rows'.
+inline int64_t query_rows(int64_t rows, int64_t threads) {
+  if (rows >= 4 * threads * 32) return 32;
+  if (rows >= 64) return 16;
+  return chunk_rows(rows, threads, kQueryChunk);
+}
+
+// Rows of G groups of n in chunks of r: chunk c is group c / per, rows [i0, i1).
+struct Chunks {
+  int64_t n, r, per;
+  Chunks(int64_t n_, int64_t r_) : n(n_), r(r_), per((n_ + r_ - 1) / r_) {}
+  int64_t total(int64_t G) const { return G * per; }
+  void at(int64_t c, int64_t* g, int64_t* i0, int64_t* i1) const {
+    *g = c / per, *i0 = c % per * r, *i1 = std::min(n, *i0 + r);
+  }
+};
+
+// The weights of `count` blocks of kWeights arrays each, checked: (D, D) or (D,).
+ffi::Error block_weights(ffi::RemainingArgs& weights, size_t first, size_t count, int64_t D, std::vector<Block>& out) {
+  if (weights.size() != first + count * kWeights)
+    return ffi::Error::InvalidArgument("attention blocks: 17 weight arrays per block expected");
+  out.resize(count);
+  for (size_t b = 0; b < count; ++b) {
+    out[b].D = D, out[b].H = D / 16;
+    for (int i = 0; i < kWeights; ++i) {
+      auto a = weights.get<ffi::Buffer<ffi::F32>>(first + b * kWeights + i);
+      if (a.has_error()) return a.error();
+      const bool matrix = i == Wq || i == Wk || i == Wv || i == Wo || i == W1 || i == W2;
+      if (a->element_count() != static_cast<size_t>(matrix ? D * D : D))
+        return ffi::Error::InvalidArgument("attention block: weights of (D, D) and (D,) expected");
+      out[b].w[i] = a->typed_data();
     }
-  });
+  }
+  return ffi::Error::Success();
 }
 
 }  // namespace
@@ -243,21 +385,28 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   const auto dx = x.dimensions(), dk = kv.dimensions();
   if (dx.size() != 3 || dk.size() != 3 || dx[0] != dk[0] || dx[2] != dk[2] || dx[2] % 16)
     return ffi::Error::InvalidArgument("attention block: x (G, nQ, D) and kv (G, nK, D) with D a multiple of 16");
-  if (weights.size() != kWeights) return ffi::Error::InvalidArgument("attention block: 17 weight arrays expected");
-  Block b;
-  b.G = dx[0], b.nQ = dx[1], b.nK = dk[1], b.D = dx[2], b.H = dx[2] / 16, b.scenes = scenes;
-  b.x = x.typed_data(), b.kv = kv.typed_data(), b.out = out->typed_data();
-  b.q_scene = q_scene.typed_data(), b.k_scene = k_scene.typed_data();
-  for (int i = 0; i < kWeights; ++i) {
-    auto a = weights.get<ffi::Buffer<ffi::F32>>(i);
-    if (a.has_error()) return a.error();
-    const bool matrix = i == Wq || i == Wk || i == Wv || i == Wo || i == W1 || i == W2;
-    if (a->element_count() != static_cast<size_t>(matrix ? b.D * b.D : b.D))
-      return ffi::Error::InvalidArgument("attention block: weights of (D, D) and (D,) expected");
-    b.w[i] = a->typed_data();
-  }
-  if (!b.index()) return ffi::Error::InvalidArgument("attention block: the rows' scene ids must ascend");
-  run(b, threads);
+  const int64_t G = dx[0], nQ = dx[1], nK = dk[1], D = dx[2];
+  std::vector<Block> blocks;
+  if (auto err = block_weights(weights, 0, 1, D, blocks); err.failure()) return err;
+  Keys K;
+  if (!K.index(G, nK, D / 16, scenes, k_scene.typed_data()) || !ascending(q_scene.typed_data(), G, nQ))
+    return ffi::Error::InvalidArgument("attention block: the rows' scene ids must ascend");
+  const Block& B = blocks[0];
+  const float *xp = x.typed_data(), *kvp = kv.typed_data();
+  const int32_t* qsp = q_scene.typed_data();
+  float* op = out->typed_data();
+  const Chunks kc(nK, chunk_rows(nK, threads, kKeyChunk)), qc(nQ, query_rows(nQ, threads));
+  const int64_t totals[2] = {kc.total(G), qc.total(G)};
+  Team::run(threads, 2, totals, [&](int phase, int64_t c) {
+    int64_t g, i0, i1;
+    if (phase == 0) {
+      kc.at(c, &g, &i0, &i1);
+      K.project(g, i0, i1, kvp + g * nK * D, B.w);
+    } else {
+      qc.at(c, &g, &i0, &i1);
+      B.queries(K, qsp + g * nQ, xp + g * nQ * D, op + g * nQ * D, i0, i1, g);
+    }
+  });
   return ffi::Error::Success();
 }
 
@@ -270,4 +419,66 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptBlockInfer, BlockInfer,
                                   .RemainingArgs()
                                   .Attr<int64_t>("scenes")
                                   .Attr<int64_t>("threads")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+// The interaction: agents (G, nA, D), lanes (G, nL, D) and their scene ids; weights: 17 per
+// block in schedule order (LA, LL, AL, AA; `depth` times) -> the agents and lanes after it.
+static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,
+                                   ffi::Buffer<ffi::S32> a_scene, ffi::Buffer<ffi::S32> l_scene,
+                                   ffi::RemainingArgs weights, int64_t scenes, int64_t threads,
+                                   ffi::ResultBuffer<ffi::F32> agents_out, ffi::ResultBuffer<ffi::F32> lanes_out) {
+  const auto da = agents.dimensions(), dl = lanes.dimensions();
+  if (da.size() != 3 || dl.size() != 3 || da[0] != dl[0] || da[2] != dl[2] || da[2] % 16)
+    return ffi::Error::InvalidArgument("interaction: agents (G, nA, D) and lanes (G, nL, D) with D a multiple of 16");
+  const int64_t G = da[0], nA = da[1], nL = dl[1], D = da[2];
+  const size_t count = weights.size() / kWeights;
+  if (count == 0 || count % 4 || 1 + count > static_cast<size_t>(Team::kMaxPhases))
+    return ffi::Error::InvalidArgument("interaction: 4, 8 or 12 blocks (LA, LL, AL, AA per round) expected");
+  std::vector<Block> blocks;
+  if (auto err = block_weights(weights, 0, count, D, blocks); err.failure()) return err;
+  const int32_t *as = a_scene.typed_data(), *ls = l_scene.typed_data();
+  // each block's keys: LA reads agents, LL and AL lanes, AA agents; two scratch sets per
+  // kind, since a block writes the next one's keys while it reads its own
+  Keys keys[4];  // LA, LL, AL, AA
+  for (int k = 0; k < 4; ++k)
+    if (!keys[k].index(G, k == 0 || k == 3 ? nA : nL, D / 16, scenes, k == 0 || k == 3 ? as : ls))
+      return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
+  if (!ascending(as, G, nA) || !ascending(ls, G, nL))
+    return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
+  float *ap = agents_out->typed_data(), *lp = lanes_out->typed_data();
+  std::memcpy(ap, agents.typed_data(), G * nA * D * sizeof(float));
+  std::memcpy(lp, lanes.typed_data(), G * nL * D * sizeof(float));
+  const Chunks ac(nA, query_rows(nA, threads)), lc(nL, query_rows(nL, threads));
+  const Chunks first(nA, chunk_rows(nA, threads, kKeyChunk));
+  std::vector<int64_t> totals(1 + count);
+  totals[0] = first.total(G);
+  for (size_t b = 0; b < count; ++b) totals[1 + b] = (b % 4 < 2 ? lc : ac).total(G);  // LA, LL query lanes
+  Team::run(threads, static_cast<int>(1 + count), totals.data(), [&](int phase, int64_t c) {
+    int64_t g, i0, i1;
+    if (phase == 0) {  // the first block's keys: the agents
+      first.at(c, &g, &i0, &i1);
+      keys[0].project(g, i0, i1, ap + g * nA * D, blocks[0].w);
+      return;
+    }
+    const size_t b = phase - 1, kind = b % 4;
+    const bool on_lanes = kind < 2;
+    const int64_t n = on_lanes ? nL : nA;
+    (on_lanes ? lc : ac).at(c, &g, &i0, &i1);
+    float* rows = (on_lanes ? lp : ap) + g * n * D;
+    blocks[b].queries(keys[kind], (on_lanes ? ls : as) + g * n, rows, rows, i0, i1, g);
+    if (b + 1 < count) keys[(kind + 1) % 4].project(g, i0, i1, rows, blocks[b + 1].w);
+  });
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptInteractionInfer, InteractionInfer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .RemainingArgs()
+                                  .Attr<int64_t>("scenes")
+                                  .Attr<int64_t>("threads")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());

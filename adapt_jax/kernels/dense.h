@@ -206,7 +206,7 @@ inline void layer_norm_all(float* x, int64_t ld, int64_t T, int64_t D, const flo
 // state is shared with the helpers (they may look at it after the call has returned).
 class Team {
  public:
-  static constexpr int kMaxPhases = 4;
+  static constexpr int kMaxPhases = 16;
 
   Team(int phases, const int64_t* totals, std::function<void(int, int64_t)> work)
       : phases_(phases), work_(std::move(work)) {

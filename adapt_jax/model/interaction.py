@@ -13,6 +13,7 @@ rows get the values they get on the padded tensors.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -72,6 +73,7 @@ class InteractionModule(nn.Module):
     dropout: float = 0.1
     order: str = "iterative"
     kernels: bool = False  # C++ attention cores and LayerNorms (model.cpu_kernels)
+    fused: bool = True  # with `kernels`, inference on packed rows in the iterative order in one C++ call
 
     def setup(self):
         def blocks():
@@ -88,6 +90,11 @@ class InteractionModule(nn.Module):
             if not self.kernels:
                 raise ValueError("packed rows need the C++ kernels (model.cpu_kernels)")
             ra, rl = agent_mask, lane_mask
+            if (self.fused and deterministic and self.order == "iterative" and self.depth <= 3
+                    and not self.is_initializing()):  # the call's 1 + 4 depth phases (dense.h: Team)
+                static = (self.hidden, self.num_heads, self.depth, ra.scenes, ra.pad, rl.pad)
+                return _fused_interaction(static, self.variables["params"], agents, lanes, ra.scene, ra.slot,
+                                          rl.scene, rl.slot)
             masks = dict(LA=(rl, ra), LL=(rl, rl), AL=(ra, rl), AA=(ra, ra))
             return self._run(agents, lanes, masks, deterministic)
         masks = dict(LA=pair_mask(lane_mask, agent_mask), LL=pair_mask(lane_mask, lane_mask),
@@ -116,3 +123,30 @@ class InteractionModule(nn.Module):
         for kind, layer in schedule:
             agents, lanes = step(kind, layer, agents, lanes)
         return agents, lanes
+
+
+# Inference on packed rows (model.cpu_kernels, no dropout, the iterative order): all blocks
+# in one C++ call (`kernels.interaction`), differentiated through the blocks one by one.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_interaction(static, params, agents, lanes, a_scene, a_slot, l_scene, l_slot):
+    from adapt_jax import kernels
+
+    depth, scenes = static[2], static[3]
+    blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
+    return kernels.interaction(blocks, agents, lanes, a_scene, l_scene, scenes)
+
+
+def _fused_interaction_fwd(static, params, *args):
+    return _fused_interaction(static, params, *args), (params, args)
+
+
+def _fused_interaction_bwd(static, res, g):
+    hidden, heads, depth, scenes, apad, lpad = static
+    params, (agents, lanes, a_scene, a_slot, l_scene, l_slot) = res
+    module = InteractionModule(hidden, heads, depth, 0.0, "iterative", kernels=True, fused=False, parent=None)
+    rows = (PackedRows(a_scene, a_slot, scenes, apad), PackedRows(l_scene, l_slot, scenes, lpad))
+    _, vjp = jax.vjp(lambda p, a, l: module.apply({"params": p}, a, l, *rows, True), params, agents, lanes)
+    return (*vjp(g), None, None, None, None)
+
+
+_fused_interaction.defvjp(_fused_interaction_fwd, _fused_interaction_bwd)
