@@ -30,7 +30,7 @@ namespace {
 
 using namespace adapt;
 
-constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // at most; multiples of the products' 6-row tiles
+constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // rows per chunk, at most
 constexpr int kTile = 4;  // query rows per score tile
 constexpr float kEps = 1e-5f;
 
@@ -333,28 +333,41 @@ struct Block {
   }
 };
 
-// Chunks of about a quarter of a thread's share of the rows (so that a late helper still
-// finds work), in multiples of 6 rows, at most kKeyChunk / kQueryChunk.
-inline int64_t chunk_rows(int64_t rows, int64_t threads, int64_t most) {
-  const int64_t share = (rows + 4 * threads - 1) / (4 * threads);
-  return std::min(most, std::max<int64_t>(6, (share + 5) / 6 * 6));
-}
-
-// Query chunks: whole blocks of 16 rows (attend16) from 64 rows on (32 once every thread
-// gets four such chunks), else chunk_rows'.
-inline int64_t query_rows(int64_t rows, int64_t threads) {
-  if (rows >= 4 * threads * 32) return 32;
-  if (rows >= 64) return 16;
-  return chunk_rows(rows, threads, kQueryChunk);
-}
-
-// Rows of G groups of n in chunks of r: chunk c is group c / per, rows [i0, i1).
+// How G groups of n rows are split into chunks: blocks of r rows after a first, shorter
+// chunk of the remainder (so that the phase does not end on it), or (r = 0) `count`
+// chunks whose sizes differ by at most one row.
 struct Chunks {
-  int64_t n, r, per;
-  Chunks(int64_t n_, int64_t r_) : n(n_), r(r_), per((n_ + r_ - 1) / r_) {}
-  int64_t total(int64_t G) const { return G * per; }
+  int64_t n, count, r, first;
+
+  // Blocks of 16 or 32 query rows (attend16) from 64 rows on (32 once every thread gets
+  // four), else `even` chunks of at most kQueryChunk.
+  static Chunks queries(int64_t n, int64_t threads) {
+    if (n < 64) return even(n, threads, kQueryChunk);
+    const int64_t r = n >= 4 * threads * 32 ? 32 : 16;
+    return {n, (n + r - 1) / r, r, n % r};
+  }
+
+  // About four chunks per thread (so that a late helper still finds work) of at least 4 and
+  // at most `most` rows, their number a multiple of the threads where there are more.
+  static Chunks even(int64_t n, int64_t threads, int64_t most) {
+    int64_t count = std::max<int64_t>(std::min(4 * threads, (n + 3) / 4), (n + most - 1) / most);
+    if (count > threads) count = count / threads * threads;
+    return {n, std::max<int64_t>(count, 1), 0, 0};
+  }
+
+  int64_t total(int64_t G) const { return G * count; }
+
+  // chunk c: group c / count, rows [i0, i1)
   void at(int64_t c, int64_t* g, int64_t* i0, int64_t* i1) const {
-    *g = c / per, *i0 = c % per * r, *i1 = std::min(n, *i0 + r);
+    const int64_t k = c % count;
+    *g = c / count;
+    if (r == 0) {
+      *i0 = k * n / count, *i1 = (k + 1) * n / count;
+    } else if (first > 0) {
+      *i0 = k == 0 ? 0 : first + (k - 1) * r, *i1 = k == 0 ? first : first + k * r;
+    } else {
+      *i0 = k * r, *i1 = (k + 1) * r;
+    }
   }
 };
 
@@ -395,7 +408,7 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   const float *xp = x.typed_data(), *kvp = kv.typed_data();
   const int32_t* qsp = q_scene.typed_data();
   float* op = out->typed_data();
-  const Chunks kc(nK, chunk_rows(nK, threads, kKeyChunk)), qc(nQ, query_rows(nQ, threads));
+  const Chunks kc = Chunks::even(nK, threads, kKeyChunk), qc = Chunks::queries(nQ, threads);
   const int64_t totals[2] = {kc.total(G), qc.total(G)};
   Team::run(threads, 2, totals, [&](int phase, int64_t c) {
     int64_t g, i0, i1;
@@ -448,8 +461,8 @@ static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi
   float *ap = agents_out->typed_data(), *lp = lanes_out->typed_data();
   std::memcpy(ap, agents.typed_data(), G * nA * D * sizeof(float));
   std::memcpy(lp, lanes.typed_data(), G * nL * D * sizeof(float));
-  const Chunks ac(nA, query_rows(nA, threads)), lc(nL, query_rows(nL, threads));
-  const Chunks first(nA, chunk_rows(nA, threads, kKeyChunk));
+  const Chunks ac = Chunks::queries(nA, threads), lc = Chunks::queries(nL, threads);
+  const Chunks first = Chunks::even(nA, threads, kKeyChunk);
   std::vector<int64_t> totals(1 + count);
   totals[0] = first.total(G);
   for (size_t b = 0; b < count; ++b) totals[1 + b] = (b % 4 < 2 ? lc : ac).total(G);  // LA, LL query lanes
