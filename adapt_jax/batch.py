@@ -4,6 +4,11 @@ Shapes (leading batch axes `...` are optional; the model treats them as batch di
   B scenes, A agent slots, Va vectors per agent, L lane slots, Vl vectors per lane,
   F = 128 vector width, T = 30 future steps.
 Padding is plain zeros with the mask False; the model never reads padded entries.
+
+A narrow batch (`Batch.narrowed`, `interop.official.collate(..., narrow=True)`) carries only
+the columns the official layout fills: agent vectors (..., 10), lane vectors (..., 18), an
+eighth of the 128-wide arrays' bytes to collate and copy in. A model with
+input_columns="official" reads either kind and computes the same.
 """
 from __future__ import annotations
 
@@ -15,6 +20,8 @@ VECTOR_WIDTH = 128
 # model.input_columns="official" reads only these.
 OFFICIAL_AGENT_COLUMNS = (0, 10)  # [start, stop)
 OFFICIAL_LANE_COLUMNS = (VECTOR_WIDTH - 18, VECTOR_WIDTH)
+NARROW_WIDTHS = (OFFICIAL_AGENT_COLUMNS[1] - OFFICIAL_AGENT_COLUMNS[0],
+                 OFFICIAL_LANE_COLUMNS[1] - OFFICIAL_LANE_COLUMNS[0])  # agent, lane vector widths
 META_WIDTH = 5
 NUM_FUTURE = 30
 
@@ -40,15 +47,37 @@ class Batch:
         B = self.agent_vectors.shape[0] if self.agent_vectors.ndim == 4 else 1
         return dict(B=B, A=A, Va=Va, L=L, Vl=Vl, T=self.targets.shape[-2])
 
+    @property
+    def narrow(self) -> bool:
+        """Whether the vectors carry only the official columns (agents 10, lanes 18)."""
+        return (self.agent_vectors.shape[-1], self.lane_vectors.shape[-1]) == NARROW_WIDTHS
+
+    def narrowed(self) -> "Batch":
+        """This batch with only the official columns of its vectors (a copy; itself if narrow).
+        Columns outside them must be 0, as the official layout leaves them."""
+        if self.narrow:
+            return self
+        import jax.numpy as jnp
+
+        (a0, a1), (l0, l1) = OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+        xp = np if isinstance(self.agent_vectors, np.ndarray) else jnp
+        return self.replace(agent_vectors=xp.array(self.agent_vectors[..., a0:a1]),
+                            lane_vectors=xp.array(self.lane_vectors[..., l0:l1]))
+
     def validate(self) -> "Batch":
-        """Asserts the shape contract and that every real input is finite."""
+        """Asserts the shape contract (vectors 128 wide, or narrow) and that every real input
+        is finite."""
         B_ = self.agent_vectors.shape[:-3]
         A, Va, F = self.agent_vectors.shape[-3:]
         L, Vl = self.lane_vectors.shape[-3:-1]
         T = self.targets.shape[-2]
+        Fl = NARROW_WIDTHS[1] if self.narrow else F
+        if not self.narrow and F != VECTOR_WIDTH:
+            raise ValueError(f"Batch: vectors {F} wide, expected {VECTOR_WIDTH} or narrow "
+                             f"(agents {NARROW_WIDTHS[0]}, lanes {NARROW_WIDTHS[1]})")
         chex.assert_shape(self.agent_vectors, (*B_, A, Va, F))
         chex.assert_shape(self.agent_vector_mask, (*B_, A, Va))
-        chex.assert_shape(self.lane_vectors, (*B_, L, Vl, F))
+        chex.assert_shape(self.lane_vectors, (*B_, L, Vl, Fl))
         chex.assert_shape(self.lane_vector_mask, (*B_, L, Vl))
         chex.assert_shape(self.agent_mask, (*B_, A))
         chex.assert_shape(self.lane_mask, (*B_, L))

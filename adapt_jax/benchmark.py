@@ -484,6 +484,15 @@ class JaxSystem:
         data = self._sharding(self.layout(batch.shape["B"])[0])[1]
         return self.jax.device_put(batch, data) if data is not None else self.jax.device_put(batch)
 
+    def collate(self, scenes: Sequence[SceneDict], pad: dict[str, int]) -> Batch:
+        """Scene dicts as a timed prediction collates them: a narrow batch (only the official
+        columns, the ones the model reads; `Batch.narrowed`), an eighth of the 128-wide
+        vectors' bytes to write and hand over: one scene 151 -> 89 us to collate, 69 -> 35 us
+        to take in (benchmark/NOTES.md, tenth stop)."""
+        from adapt_jax.interop import official
+
+        return official.collate(scenes, pad_to=pad, narrow=True)
+
     def feed(self, batch: Batch) -> Batch:
         """`batch` as a timed prediction hands it to the compiled forward. On one device the
         numpy batch itself: the compiled call takes its leaves in, 1.3-1.4 ms faster for
@@ -813,15 +822,18 @@ class Runner:
 
     def _scenes_to_predictions(self, name: str, system: Any, scenes: Sequence[SceneDict], batch: Batch):
         """A call predicting `scenes` from the scene dicts, each system's own conversion timed
-        with its forward (JAX: collate to `batch`'s shape, then `JaxSystem.feed`; the torch reference:
-        the same collate and torch tensors; official: its per-scene tensors, padded inside its
-        forward), so that no system's padding is left out of the time."""
-        fn, info = system.predict_fn(self._inputs(name, scenes, batch))
+        with its forward (JAX: `JaxSystem.collate` to `batch`'s shape, then `JaxSystem.feed`;
+        the torch reference: the 128-wide collate and torch tensors; official: its per-scene
+        tensors, padded inside its forward), so that no system's padding is left out of the
+        time."""
         if name == "official":
+            fn, info = system.predict_fn(self._inputs(name, scenes, batch))
             return (lambda: fn(system.put(scenes))), info
         pad = {k: batch.shape[k] for k in ("A", "Va", "L", "Vl")}
+        collate = getattr(system, "collate", make_batch)
+        fn, info = system.predict_fn(system.put(collate(scenes, pad)))
         feed = getattr(system, "feed", system.put)
-        return (lambda: fn(feed(make_batch(scenes, pad)))), info
+        return (lambda: fn(feed(collate(scenes, pad)))), info
 
     def _warm(self, label: str, make: Callable[[str, Any], tuple[Callable[[], Any], dict]],
               warmup: int) -> tuple[dict[str, Callable[[], Any]], dict[str, dict]]:
@@ -944,7 +956,10 @@ def host_costs(system: Optional[Any], scenes: Sequence[SceneDict], pad: dict[str
     vec_bytes = np.asarray(batch.agent_vectors).nbytes + np.asarray(batch.lane_vectors).nbytes
     out = dict(batch_size=len(scenes), collate_s=t["median_s"], batch_mb=nbytes / 2 ** 20,
                vector_tensors_mb=vec_bytes / 2 ** 20)
-    if system is not None:
+    if system is not None:  # the JAX predictions' own (narrow) collate
+        narrow = system.collate(scenes, pad)
+        out["jax_collate_s"] = measure(lambda: system.collate(scenes, pad), 2, warmup=0)["median_s"]
+        out["jax_vector_tensors_mb"] = (narrow.agent_vectors.nbytes + narrow.lane_vectors.nbytes) / 2 ** 20
         out["jax_device_put_s"] = measure(
             lambda: system.jax.block_until_ready(system.put(batch)), 2, warmup=1)["median_s"]
     if torch_system is not None:

@@ -189,6 +189,45 @@ def test_row_budgets_merge_round_trip_and_read_old_floors():
                                                        lane_rows=PackBudget.of(small, rows=True).lane_rows)
 
 
+def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
+    # Batch.narrowed / official.collate(narrow=True): only the official columns, the same
+    # function for a model with input_columns="official" (dense and packed, loss and grads)
+    from adapt_jax.benchmark import argoverse_like_scenes
+    from adapt_jax.interop import official
+
+    scenes = argoverse_like_scenes(np.random.default_rng(5), 3, (3, 6), (5, 12))
+    wide = official.collate(scenes)
+    narrow = official.collate(scenes, narrow=True)
+    assert narrow.narrow and not wide.narrow
+    assert narrow.agent_vectors.shape[-1] == 10 and narrow.lane_vectors.shape[-1] == 18
+    for key in wide.keys():
+        np.testing.assert_array_equal(getattr(narrow, key), getattr(wide.narrowed(), key), err_msg=key)
+    narrow.validate()
+    small = dict(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0)
+    model = ADAPT(ModelConfig(**small, input_columns="official"))
+    variables = model.init(jax.random.PRNGKey(0), wide)
+    assert jax.tree.structure(model.init(jax.random.PRNGKey(0), narrow)) == jax.tree.structure(variables)
+
+    def loss(batch, pack):
+        def f(params):
+            out = model.apply({**variables, "params": params}, batch, pack=pack)
+            return adapt_loss(out, batch, True)[0], out
+        return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
+
+    for pack in (None, PackBudget.of(wide, 1)):
+        (l0, out0), g0 = loss(wide, pack)
+        (l1, out1), g1 = loss(narrow, pack)
+        np.testing.assert_allclose(l1, l0, rtol=1e-6)
+        np.testing.assert_allclose(out1.trajectories, out0.trajectories, rtol=0,
+                                   atol=1e-6 * float(jnp.max(jnp.abs(out0.trajectories))))
+        for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(a))) + 1e-12)
+    with pytest.raises(ValueError, match="input_columns='official'"):
+        ADAPT(ModelConfig(**small)).init(jax.random.PRNGKey(0), narrow)
+    with pytest.raises(ValueError, match="128 or narrow"):
+        wide.replace(agent_vectors=wide.agent_vectors[..., :64], lane_vectors=wide.lane_vectors[..., :64]).validate()
+
+
 def test_official_input_columns_read_only_the_filled_columns_and_compute_the_same_function():
     from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
     from adapt_jax.benchmark import argoverse_like_scenes, make_batch

@@ -338,6 +338,26 @@ def test_fused_decoder_matches_the_flax_decoder(head, hidden):
     _close(grads, grads0)
 
 
+def test_fused_model_reads_a_narrow_batch_as_the_wide_one():
+    # the fused subgraphs read a narrow batch's columns against the first layer's rows of the
+    # official columns (row0), the whole inference forward equal to the wide batch's
+    from adapt_jax.benchmark import argoverse_like_scenes
+    from adapt_jax.interop import official
+
+    scenes = argoverse_like_scenes(np.random.default_rng(6), 2, (3, 6), (5, 12))
+    wide, narrow = (official.collate(scenes, narrow=n) for n in (False, True))
+    model = ADAPT(dataclasses.replace(SMALL, cpu_kernels=True, input_columns="official"))
+    variables = jax.jit(model.init)(jax.random.PRNGKey(0), wide)
+    pack = PackBudget.of(wide, 1, rows=True)
+    run = jax.jit(lambda v, b: model.apply(v, b, pack=pack))
+    text = jax.jit(lambda v, b: model.apply(v, b, pack=pack)).lower(variables, narrow).as_text()
+    assert text.count("AdaptSubgraphInfer") == 2
+    out0, out1 = run(variables, wide), run(variables, narrow)
+    assert float(jnp.abs(out0.trajectories).max()) > 0.1
+    np.testing.assert_array_equal(np.asarray(out1.trajectories), np.asarray(out0.trajectories))
+    np.testing.assert_array_equal(np.asarray(out1.logits), np.asarray(out0.logits))
+
+
 def test_loading_the_kernels_keeps_subnormal_floats():
     # a library linked with -ffast-math's crtfastmath would set flush-to-zero for the process
     assert kernels.status() is None

@@ -4,7 +4,7 @@ Entry points (a stable contract):
   load_ex_list(path)             official "ex_list" file -> list of raw dicts (safe unpickling)
   preprocess(raw)                validation-mode preprocessing of one raw dict
   preprocess_file_scenes(raws, path)  the same for a file's scenes, errors naming file and index
-  collate(scenes)                preprocessed dicts -> padded `Batch`
+  collate(scenes, narrow=...)    preprocessed dicts -> padded `Batch` (narrow: official columns only)
   load_checkpoint(path)          official checkpoint -> {key: np.ndarray}
   params_from_state_dict / state_dict_from_params
   apply(params, batch, multi_agent=...) -> (trajectories (B, A, 6, 30, 2), logits (B, A, 6))
@@ -23,7 +23,8 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from adapt_jax.batch import META_WIDTH, NUM_FUTURE, VECTOR_WIDTH, Batch
+from adapt_jax.batch import (META_WIDTH, NUM_FUTURE, OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS, VECTOR_WIDTH,
+                             Batch)
 from adapt_jax.interop.convert import (StateDictError, official_config,  # noqa: F401 (re-export)
                                        params_from_state_dict, state_dict_from_params)
 from adapt_jax.loss import adapt_loss
@@ -158,26 +159,32 @@ def preprocess(raw: dict) -> dict:
     )
 
 
-def collate(scenes: Sequence[dict], *, pad_to: dict | None = None) -> Batch:
+def collate(scenes: Sequence[dict], *, pad_to: dict | None = None, narrow: bool = False) -> Batch:
     """Preprocessed dicts -> padded numpy `Batch` (to the batch maximum, or `pad_to`
-    sizes A, Va, L, Vl where given)."""
+    sizes A, Va, L, Vl where given); `narrow`: only the official columns of the vectors
+    (`Batch.narrowed`), the same batch without its zero columns."""
     pad_to = pad_to or {}
     B = len(scenes)
-    A = max(pad_to.get("A", 1), max(len(s["agent_data"]) for s in scenes))
-    Va = max(pad_to.get("Va", 1), max(len(v) for s in scenes for v in s["agent_data"]))
-    L = max(pad_to.get("L", 1), max(len(s["lane_data"]) for s in scenes))
-    Vl = max([pad_to.get("Vl", 1)] + [len(v) for s in scenes for v in s["lane_data"]])
+    lengths = [[np.fromiter(map(len, s[key]), np.int64, len(s[key])) for key in ("agent_data", "lane_data")]
+               for s in scenes]  # per scene: its agents' and lanes' vector counts
+    A = max(pad_to.get("A", 1), max(len(a) for a, _ in lengths))
+    Va = max([pad_to.get("Va", 1)] + [int(a.max()) for a, _ in lengths if len(a)])
+    L = max(pad_to.get("L", 1), max(len(lane) for _, lane in lengths))
+    Vl = max([pad_to.get("Vl", 1)] + [int(lane.max()) for _, lane in lengths if len(lane)])
+    (a0, a1), (l0, l1) = (OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS) if narrow else ((0, VECTOR_WIDTH),) * 2
     f32 = np.float32
-    av, avm = np.zeros((B, A, Va, VECTOR_WIDTH), f32), np.zeros((B, A, Va), bool)
-    lv, lvm = np.zeros((B, L, Vl, VECTOR_WIDTH), f32), np.zeros((B, L, Vl), bool)
+    av, avm = np.zeros((B, A, Va, a1 - a0), f32), np.zeros((B, A, Va), bool)
+    lv, lvm = np.zeros((B, L, Vl, l1 - l0), f32), np.zeros((B, L, Vl), bool)
     meta = np.zeros((B, A, META_WIDTH), f32)
     tgt, tv = np.zeros((B, A, NUM_FUTURE, 2), f32), np.zeros((B, A, NUM_FUTURE), bool)
     scored = np.zeros((B, A), bool)
-    for b, s in enumerate(scenes):
-        for i, v in enumerate(s["agent_data"]):
-            av[b, i, : len(v)], avm[b, i, : len(v)] = v, True
-        for i, v in enumerate(s["lane_data"]):
-            lv[b, i, : len(v)], lvm[b, i, : len(v)] = v, True
+    for b, (s, counts) in enumerate(zip(scenes, lengths)):
+        for polylines, n, vec, mask, lo, hi in ((s["agent_data"], counts[0], av, avm, a0, a1),
+                                               (s["lane_data"], counts[1], lv, lvm, l0, l1)):
+            if len(n):  # every polyline's vectors at once: (P, V) slots in order
+                real = np.arange(vec.shape[2]) < n[:, None]
+                vec[b, :len(n)][real] = np.concatenate(polylines)[:, lo:hi]
+                mask[b, :len(n)] = real
         n = len(s["agent_data"])
         meta[b, :n] = s["meta_info"]
         tgt[b, :n], tv[b, :n] = s["labels"], s["label_is_valid"]

@@ -341,9 +341,14 @@ def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,
     with the helper threads: params its parameters (layers_0 ...), vectors (G, S, V, F) and
     mask (G, S, V) the padded polylines of G groups (the call gathers the real vectors), the
     first layer reading only the columns [start, stop) of F when `columns` is given -> (G, S,
-    hidden), 0 for polylines without vectors. Not differentiable by itself."""
+    hidden), 0 for polylines without vectors; vectors that hold only those columns (F = stop -
+    start, a narrow batch) meet the first layer's rows [start, stop). Not differentiable by
+    itself."""
+    from adapt_jax.model.subgraph import held_columns
+
     G, S, V, F = vectors.shape
-    lo, hi = columns or (0, F)
+    lo, hi = held_columns(F, columns)
+    row0 = columns[0] if columns else 0  # the first layer's row of column lo
     weights = []  # whole kernels: the call reads their row blocks in place (no slices to wait for)
     for i in range(len(params)):
         layer = params[f"layers_{i}"]
@@ -351,7 +356,8 @@ def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,
                     layer["layer2"]["kernel"], layer["layer2"]["bias"]]
     out = jax.ShapeDtypeStruct((G, S, hidden), vectors.dtype)
     return _ffi_call("AdaptSubgraphInfer", out, vectors.reshape(G, S * V, F), mask.reshape(G, S * V), *weights,
-                     vectors=np.int64(V), lo=np.int64(lo), hi=np.int64(hi), threads=np.int64(call_threads()))
+                     vectors=np.int64(V), lo=np.int64(lo), hi=np.int64(hi), row0=np.int64(row0),
+                     threads=np.int64(call_threads()))
 
 
 def _mlp_weights(p) -> list:

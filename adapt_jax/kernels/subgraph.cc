@@ -2,7 +2,8 @@
 // inference) on the padded vectors and their mask, in one call whose chunks the process's
 // helper threads share (dense.h). Each chunk is a run of whole polylines whose real vectors
 // it gathers itself, so it goes through every layer on its own:
-//   layer 0: h = relu(LN(x W1[cols] + b1)) W2 + b2,
+//   layer 0: h = relu(LN(x[cols] W1[rows] + b1)) W2 + b2 (x's columns [lo, hi) meet W1's rows
+//            [row0, row0 + hi - lo): the same ones for 128-wide vectors, the layout's for narrow),
 //   layer l: h = relu(LN((h W1[:H] + b1) + (pooled W1[H:])[polyline])) W2 + b2,
 // with pooled = max(max of h over the polyline's vectors, 0) after each layer; the feature
 // is [max of h, pooled] (H = D / 2), and 0 for a polyline without vectors. Each layer's
@@ -25,12 +26,12 @@ using namespace adapt;
 
 constexpr int64_t kChunkRows = 48;
 constexpr float kEps = 1e-5f;
-// per layer: W1 whole (layer 0 reads its rows [lo, hi), later ones [0, H) for h and [H, 2H)
+// per layer: W1 whole (layer 0 reads its rows [row0, row0 + hi - lo), later ones [0, H) for h and [H, 2H)
 // for pooled), b1, LN scale and bias, W2, b2
 constexpr int kPerLayer = 6;
 
 struct Subgraph {
-  int64_t G, S, V, F, lo, hi, D, layers;  // vectors (G, S * V, F), mask (G, S * V); out (G, S, D)
+  int64_t G, S, V, F, lo, hi, row0, D, layers;  // vectors (G, S * V, F), mask (G, S * V); out (G, S, D)
   std::vector<int64_t> M;                  // per layer: the hidden width
   const float* x;
   const bool* mask;
@@ -61,7 +62,7 @@ struct Subgraph {
     for (int64_t l = 0; l < layers; ++l) {
       const int64_t Ml = M[l];
       if (l == 0) {
-        matmul(xs.data(), Fc, T, Fc, weight(0, 0) + lo * Ml, Ml, hid.data(), Ml);
+        matmul(xs.data(), Fc, T, Fc, weight(0, 0) + row0 * Ml, Ml, hid.data(), Ml);
       } else {
         matmul(h.data(), H, T, H, weight(l, 0), Ml, hid.data(), Ml);
         matmul(pooled.data(), H, P, H, weight(l, 0) + H * Ml, Ml, table.data(), Ml);
@@ -102,7 +103,7 @@ struct Subgraph {
 }  // namespace
 
 static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> mask, ffi::RemainingArgs weights,
-                                int64_t vectors, int64_t lo, int64_t hi, int64_t threads,
+                                int64_t vectors, int64_t lo, int64_t hi, int64_t row0, int64_t threads,
                                 ffi::ResultBuffer<ffi::F32> out) {
   const auto dx = x.dimensions(), dm = mask.dimensions(), dout = out->dimensions();
   if (dx.size() != 3 || dm.size() != 2 || dout.size() != 3 || dm[0] != dx[0] || dm[1] != dx[1] || dout[0] != dx[0] ||
@@ -112,7 +113,7 @@ static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> 
   if (weights.size() == 0 || weights.size() % kPerLayer)
     return ffi::Error::InvalidArgument("subgraph: 6 weight arrays per layer expected");
   Subgraph s;
-  s.G = dx[0], s.S = dout[1], s.V = vectors, s.F = dx[2], s.lo = lo, s.hi = hi, s.D = dout[2];
+  s.G = dx[0], s.S = dout[1], s.V = vectors, s.F = dx[2], s.lo = lo, s.hi = hi, s.row0 = row0, s.D = dout[2];
   s.layers = weights.size() / kPerLayer;
   s.x = x.typed_data(), s.mask = mask.typed_data(), s.out = out->typed_data();
   for (size_t i = 0; i < weights.size(); ++i) {
@@ -122,8 +123,8 @@ static ffi::Error SubgraphInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::PRED> 
     const size_t j = i % kPerLayer, count = a->element_count();
     if (j == 0) {  // W1: layer 0 reads F rows, later ones 2H = D
       const auto dw = a->dimensions();
-      if (dw.size() != 2 || dw[1] % 16 || dw[0] != (i == 0 ? s.F : s.D))
-        return ffi::Error::InvalidArgument("subgraph: W1 (F or D, M), M a multiple of 16");
+      if (dw.size() != 2 || dw[1] % 16 || (i == 0 ? row0 < 0 || dw[0] < row0 + hi - lo : dw[0] != s.D))
+        return ffi::Error::InvalidArgument("subgraph: W1 (rows for columns [row0, row0 + hi - lo) or D, M), M a multiple of 16");
       s.M.push_back(dw[1]);
     } else {
       const int64_t M = s.M.back(), H = s.D / 2;
@@ -164,5 +165,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptSubgraphInfer, SubgraphInfer,
                                   .Attr<int64_t>("vectors")
                                   .Attr<int64_t>("lo")
                                   .Attr<int64_t>("hi")
+                                  .Attr<int64_t>("row0")
                                   .Attr<int64_t>("threads")
                                   .Ret<ffi::Buffer<ffi::F32>>());

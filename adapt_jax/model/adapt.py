@@ -177,6 +177,8 @@ class ADAPT(nn.Module):
                  pack: Optional[PackBudget] = None) -> ModelOutput:
         agent_encoder = self.agent_subgraph if self.config.subgraphs == "dual" else self.lane_subgraph
         official = self.config.input_columns == "official"
+        if batch.narrow and not official:
+            raise ValueError("a narrow batch (the official columns only) needs model.input_columns='official'")
         agents = agent_encoder(batch.agent_vectors, batch.agent_vector_mask, pack and pack.agents,
                                OFFICIAL_AGENT_COLUMNS if official else None, deterministic)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,

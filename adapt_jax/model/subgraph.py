@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from adapt_jax.batch import VECTOR_WIDTH
 from adapt_jax.model.mlp import MLP, Gathered, Slab
 
 Pack = tuple[int, int]  # (groups G, vector slots n per group)
@@ -85,10 +86,25 @@ def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1)
     return groups, min(round_up_budget(n), per_group.shape[1])
 
 
+def held_columns(width: int, columns: Optional[tuple[int, int]]) -> tuple[int, int]:
+    """Which of a vector array's `width` columns hold `columns` [start, stop) of the
+    VECTOR_WIDTH-wide layout: those columns themselves, or all of them when the array is
+    exactly that wide (a narrow batch, `Batch.narrowed`)."""
+    if columns is None:
+        return 0, width
+    if width == columns[1] - columns[0]:
+        return 0, width
+    if width != VECTOR_WIDTH:
+        raise ValueError(f"vectors {width} wide hold neither the {VECTOR_WIDTH}-wide layout nor only "
+                         f"its columns {columns}")
+    return columns
+
+
 def _slab(vectors: jax.Array, columns: Optional[tuple[int, int]]):
     if columns is None:
         return vectors
-    return Slab(vectors[..., columns[0]:columns[1]], columns[0], vectors.shape[-1])
+    lo, hi = held_columns(vectors.shape[-1], columns)
+    return Slab(vectors[..., lo:hi], columns[0], VECTOR_WIDTH)
 
 
 class PolylineSubgraph(nn.Module):
@@ -103,11 +119,12 @@ class PolylineSubgraph(nn.Module):
     def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None,
                  columns: Optional[tuple[int, int]] = None, inference: bool = False) -> jax.Array:
         """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden).
-        `columns` [start, stop): the only columns of F that may be nonzero; the first layer
-        reads just those (model.input_columns). `inference` with `kernels` and a pack: the
-        forward pass in one C++ call (`kernels.polyline_subgraph`)."""
+        `columns` [start, stop): the only columns of the 128-wide layout that may be nonzero;
+        the first layer reads just those (model.input_columns), from 128-wide vectors or from
+        vectors that hold only them (F = stop - start). `inference` with `kernels` and a pack:
+        the forward pass in one C++ call (`kernels.polyline_subgraph`)."""
         if (pack is not None and inference and self.kernels and self.fused and not self.is_initializing()
-                and self.hidden % 32 == 0 and vectors.shape[-1] % 16 == 0):
+                and self.hidden % 32 == 0):
             return _fused_subgraph((self.hidden, self.depth, *pack, columns), self.variables["params"], vectors, mask)
         if pack is not None:
             return self._packed(vectors, mask, *pack, columns)
@@ -127,7 +144,7 @@ class PolylineSubgraph(nn.Module):
             return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1,
                                                              indices_are_sorted=True))(h, seg)
 
-        parts = (Slab(x, columns[0], vectors.shape[-1]) if columns else x,)
+        parts = (Slab(x, columns[0], VECTOR_WIDTH) if columns else x,)
         for layer in self.layers:
             h = layer(parts)  # (G, n, hidden/2)
             pooled = jnp.maximum(seg_max(h), 0.0)  # (G, S + 1, hidden/2)
@@ -149,7 +166,7 @@ def _pack_vectors(vectors, mask, G: int, n: int, columns):
     flat = mask.reshape(G, S * V)
     check_budget(flat, n, "vector")
     idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
-    lo, hi = columns or (0, F)
+    lo, hi = held_columns(F, columns)
     x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
     return x, (idx // V).astype(jnp.int32), S
 
