@@ -21,15 +21,22 @@
 
 namespace adapt {
 
-// y[r, c0 : c0 + 16 NV] = x[r, :I] @ w[:I, c0 : c0 + 16 NV] for r < R; w (I, O) row-major,
-// the sum over i in order, one FMA per term.
+// Products run over the rows of w in blocks of kRows (the sum over i stays in order: a
+// block's partial sums are kept in y and go on from there), so that the rows of w a block
+// of 64 columns reads (16 KB at a 512-byte stride for a 128-wide w) stay in L1. A C++
+// harness: 16-row products cycling over 40 weight matrices 1.3-1.4x faster; the one-scene
+// forward 1.01-1.02x (benchmark/NOTES.md, tenth stop).
+constexpr int64_t kRows = 64;
+
+// y[r, c0 : c0 + 16 NV] (+)= x[r, i0:i1] @ w[i0:i1, c0 : c0 + 16 NV] for r < R (first: =); w
+// (I, O) row-major, the sum over i in order, one FMA per term.
 template <int R, int NV>
-inline void mm_tile(const float* __restrict x, int64_t ldx, int64_t I, const float* __restrict w, int64_t O,
-                    int64_t c0, float* __restrict y, int64_t ldy) {
+inline void mm_tile(const float* __restrict x, int64_t ldx, int64_t i0, int64_t i1, bool first,
+                    const float* __restrict w, int64_t O, int64_t c0, float* __restrict y, int64_t ldy) {
   __m512 acc[R][NV];
   for (int r = 0; r < R; ++r)
-    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
-  for (int64_t i = 0; i < I; ++i) {
+    for (int v = 0; v < NV; ++v) acc[r][v] = first ? _mm512_setzero_ps() : _mm512_loadu_ps(y + r * ldy + c0 + 16 * v);
+  for (int64_t i = i0; i < i1; ++i) {
     __m512 wv[NV];
     for (int v = 0; v < NV; ++v) wv[v] = _mm512_loadu_ps(w + i * O + c0 + 16 * v);
     for (int r = 0; r < R; ++r) {
@@ -44,20 +51,24 @@ inline void mm_tile(const float* __restrict x, int64_t ldx, int64_t I, const flo
 template <int NV>
 inline void mm_cols(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, int64_t c0,
                     float* y, int64_t ldy) {
-  int64_t r = 0;
-  for (; r + 6 <= T; r += 6) mm_tile<6, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy);
-  switch (T - r) {
-    case 5: mm_tile<5, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
-    case 4: mm_tile<4, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
-    case 3: mm_tile<3, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
-    case 2: mm_tile<2, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
-    case 1: mm_tile<1, NV>(x + r * ldx, ldx, I, w, O, c0, y + r * ldy, ldy); break;
-    default: break;
+  for (int64_t i0 = 0; i0 < I; i0 += kRows) {
+    const int64_t i1 = std::min(I, i0 + kRows);
+    const bool first = i0 == 0;
+    int64_t r = 0;
+    for (; r + 6 <= T; r += 6) mm_tile<6, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy);
+    switch (T - r) {
+      case 5: mm_tile<5, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy); break;
+      case 4: mm_tile<4, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy); break;
+      case 3: mm_tile<3, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy); break;
+      case 2: mm_tile<2, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy); break;
+      case 1: mm_tile<1, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, y + r * ldy, ldy); break;
+      default: break;
+    }
   }
 }
 
-// y (T, O) = x (T, I) @ w (I, O), O a multiple of 16: per block of 64 columns (its rows of
-// w stay in L1), the rows in tiles of 6.
+// y (T, O) = x (T, I) @ w (I, O), O a multiple of 16: per block of 64 columns, the rows in
+// tiles of 6.
 inline void matmul(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, float* y,
                    int64_t ldy) {
   int64_t c = 0;
@@ -72,12 +83,16 @@ inline void matmul(const float* x, int64_t ldx, int64_t T, int64_t I, const floa
 
 // mm_tile whose last vector holds only the columns in `last` (O not a multiple of 16).
 template <int R, int NV>
-inline void mm_tile_tail(const float* __restrict x, int64_t ldx, int64_t I, const float* __restrict w, int64_t O,
-                         int64_t c0, __mmask16 last, float* __restrict y, int64_t ldy) {
+inline void mm_tile_tail(const float* __restrict x, int64_t ldx, int64_t i0, int64_t i1, bool first,
+                         const float* __restrict w, int64_t O, int64_t c0, __mmask16 last, float* __restrict y,
+                         int64_t ldy) {
   __m512 acc[R][NV];
   for (int r = 0; r < R; ++r)
-    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
-  for (int64_t i = 0; i < I; ++i) {
+    for (int v = 0; v < NV; ++v)
+      acc[r][v] = first ? _mm512_setzero_ps()
+                        : _mm512_maskz_loadu_ps(v == NV - 1 ? last : static_cast<__mmask16>(0xFFFF),
+                                                y + r * ldy + c0 + 16 * v);
+  for (int64_t i = i0; i < i1; ++i) {
     __m512 wv[NV];
     for (int v = 0; v < NV; ++v)
       wv[v] = _mm512_maskz_loadu_ps(v == NV - 1 ? last : static_cast<__mmask16>(0xFFFF), w + i * O + c0 + 16 * v);
@@ -94,15 +109,20 @@ inline void mm_tile_tail(const float* __restrict x, int64_t ldx, int64_t I, cons
 template <int NV>
 inline void mm_cols_tail(const float* x, int64_t ldx, int64_t T, int64_t I, const float* w, int64_t O, int64_t c0,
                          __mmask16 last, float* y, int64_t ldy) {
-  int64_t r = 0;
-  for (; r + 6 <= T; r += 6) mm_tile_tail<6, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy);
-  switch (T - r) {
-    case 5: mm_tile_tail<5, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
-    case 4: mm_tile_tail<4, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
-    case 3: mm_tile_tail<3, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
-    case 2: mm_tile_tail<2, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
-    case 1: mm_tile_tail<1, NV>(x + r * ldx, ldx, I, w, O, c0, last, y + r * ldy, ldy); break;
-    default: break;
+  for (int64_t i0 = 0; i0 < I; i0 += kRows) {
+    const int64_t i1 = std::min(I, i0 + kRows);
+    const bool first = i0 == 0;
+    int64_t r = 0;
+    for (; r + 6 <= T; r += 6)
+      mm_tile_tail<6, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy);
+    switch (T - r) {
+      case 5: mm_tile_tail<5, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy); break;
+      case 4: mm_tile_tail<4, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy); break;
+      case 3: mm_tile_tail<3, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy); break;
+      case 2: mm_tile_tail<2, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy); break;
+      case 1: mm_tile_tail<1, NV>(x + r * ldx, ldx, i0, i1, first, w, O, c0, last, y + r * ldy, ldy); break;
+      default: break;
+    }
   }
 }
 
