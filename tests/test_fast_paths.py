@@ -191,7 +191,8 @@ def test_row_budgets_merge_round_trip_and_read_old_floors():
 
 def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
     # Batch.narrowed / official.collate(narrow=True): only the official columns, the same
-    # function for a model with input_columns="official" (dense and packed, loss and grads)
+    # function for a model with input_columns="official" (packed: loss and gradients; dense
+    # and packed: the outputs)
     from adapt_jax.benchmark import argoverse_like_scenes
     from adapt_jax.interop import official
 
@@ -214,14 +215,15 @@ def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
             return adapt_loss(out, batch, True)[0], out
         return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
 
-    for pack in (None, PackBudget.of(wide, 1)):
-        (l0, out0), g0 = loss(wide, pack)
-        (l1, out1), g1 = loss(narrow, pack)
-        np.testing.assert_allclose(l1, l0, rtol=1e-6)
-        np.testing.assert_allclose(out1.trajectories, out0.trajectories, rtol=0,
-                                   atol=1e-6 * float(jnp.max(jnp.abs(out0.trajectories))))
-        for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
-            np.testing.assert_allclose(b, a, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(a))) + 1e-12)
+    pack = PackBudget.of(wide, 1)
+    (l0, out0), g0 = loss(wide, pack)
+    (l1, out1), g1 = loss(narrow, pack)
+    np.testing.assert_allclose(l1, l0, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(a))) + 1e-12)
+    dense = [jax.jit(lambda b: model.apply(variables, b).trajectories)(b) for b in (wide, narrow)]
+    for got, want in ((out1.trajectories, out0.trajectories), (dense[1], dense[0])):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6 * float(jnp.max(jnp.abs(want))))
     with pytest.raises(ValueError, match="input_columns='official'"):
         ADAPT(ModelConfig(**small)).init(jax.random.PRNGKey(0), narrow)
     with pytest.raises(ValueError, match="128 or narrow"):

@@ -348,7 +348,7 @@ struct Chunks {
   }
 
   // About four chunks per thread (so that a late helper still finds work) of at least 4 and
-  // at most `most` rows, their number a multiple of the threads where there are more.
+  // about `most` rows at most, their number a multiple of the threads where there are more.
   static Chunks even(int64_t n, int64_t threads, int64_t most) {
     int64_t count = std::max<int64_t>(std::min(4 * threads, (n + 3) / 4), (n + most - 1) / most);
     if (count > threads) count = count / threads * threads;
