@@ -1,6 +1,7 @@
 """The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
 LayerNorm, the attention core with its hashed dropout, the fused inference attention block,
-polyline subgraph and trajectory decoder, and the whole model, values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
+interaction, polyline subgraph and trajectory decoder, and the whole model (also on narrow
+batches), values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
 rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
 gradients 1e-4 of the largest, as the torch parity tests."""
 from __future__ import annotations
@@ -255,9 +256,9 @@ def test_fused_interaction_matches_the_blocks_one_by_one(depth):
     params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
     ga, gl = (jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in (agents, lanes))
 
-    def value_and_grads(module, deterministic=True):
+    def value_and_grads(module):
         def loss(params, agents, lanes):
-            out = module.apply({"params": params}, agents, lanes, *rows, deterministic)
+            out = module.apply({"params": params}, agents, lanes, *rows, True)
             return (out[0] * ga).sum() + (out[1] * gl).sum(), out
 
         return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, agents, lanes)

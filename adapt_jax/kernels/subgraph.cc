@@ -26,8 +26,8 @@ using namespace adapt;
 
 constexpr int64_t kChunkRows = 48;
 constexpr float kEps = 1e-5f;
-// per layer: W1 whole (layer 0 reads its rows [row0, row0 + hi - lo), later ones [0, H) for h and [H, 2H)
-// for pooled), b1, LN scale and bias, W2, b2
+// per layer: W1 whole (layer 0 reads its rows [row0, row0 + hi - lo), later ones [0, H) for h
+// and [H, 2H) for pooled), b1, LN scale and bias, W2, b2
 constexpr int kPerLayer = 6;
 
 struct Subgraph {
