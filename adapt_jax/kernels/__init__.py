@@ -9,14 +9,16 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
   only over the keys and queries of each scene that the mask lets meet;
 - `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
   AVX-512 register blocks (XLA runs that transposed product at about half its rate);
-- inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block` and
-  `trajectory_decoder`, each module's whole forward pass in one call that splits its rows
-  into chunks and shares them with helper threads (dense.h) when a CPU is free for them
-  (`call_threads`); the model differentiates them through its own flax path.
+- inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block`,
+  `interaction` (all of the interaction module's blocks) and `trajectory_decoder`, each
+  module's whole forward pass in one call that splits its rows into chunks and shares them
+  with helper threads (dense.h) when a CPU is free for them (`call_threads`); the model
+  differentiates them through its own flax path.
 
 They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
 and make the full-size batch-64 train step about 2× faster and one scene's prediction about
-1.7× faster on this project's 2-core CPU (benchmark/NOTES.md). The sources are compiled
+1.7× faster on this project's 2-core CPU (measured at the eighth stop; the inference kernels
+are faster since: benchmark/NOTES.md). The sources are compiled
 with g++ on first use into a cache folder (`$ADAPT_KERNEL_CACHE`, default
 `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed by a hash of the sources and
 their headers, the flags and the jaxlib version, and written atomically.

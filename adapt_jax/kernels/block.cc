@@ -161,7 +161,6 @@ inline void attend16(const float* q, int64_t ld, const float* __restrict kr, con
   for (int i = 0; i < 16; ++i) _mm512_storeu_ps(out + i * ld, o[i]);
 }
 
-
 // The keys and values of one block: per group, each scene's keys transposed into a (16, Kp)
 // block per head (for tiles of a few query rows), and its keys and values as (Kp, 16) rows
 // per head (Kp: the scene's keys padded to 16 columns).
