@@ -189,6 +189,14 @@ def test_row_budgets_merge_round_trip_and_read_old_floors():
                                                        lane_rows=PackBudget.of(small, rows=True).lane_rows)
 
 
+def _loss_and_grads(model, variables, batch, pack):
+    """((multi-agent loss, outputs), its gradient in the params) of `model` on `batch`."""
+    def f(params):
+        out = model.apply({**variables, "params": params}, batch, pack=pack)
+        return adapt_loss(out, batch, True)[0], out
+    return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
+
+
 def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
     # Batch.narrowed / official.collate(narrow=True): only the official columns, the same
     # function for a model with input_columns="official" (packed: loss and gradients; dense
@@ -209,15 +217,9 @@ def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
     variables = model.init(jax.random.PRNGKey(0), wide)
     assert jax.tree.structure(model.init(jax.random.PRNGKey(0), narrow)) == jax.tree.structure(variables)
 
-    def loss(batch, pack):
-        def f(params):
-            out = model.apply({**variables, "params": params}, batch, pack=pack)
-            return adapt_loss(out, batch, True)[0], out
-        return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
-
     pack = PackBudget.of(wide, 1)
-    (l0, out0), g0 = loss(wide, pack)
-    (l1, out1), g1 = loss(narrow, pack)
+    (l0, out0), g0 = _loss_and_grads(model, variables, wide, pack)
+    (l1, out1), g1 = _loss_and_grads(model, variables, narrow, pack)
     np.testing.assert_allclose(l1, l0, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(a))) + 1e-12)
@@ -243,14 +245,8 @@ def test_official_input_columns_read_only_the_filled_columns_and_compute_the_sam
     variables = full.init(jax.random.PRNGKey(0), batch)
     assert jax.tree.structure(sliced.init(jax.random.PRNGKey(0), batch)) == jax.tree.structure(variables)
 
-    def loss(model, pack):
-        def f(params):
-            out = model.apply({**variables, "params": params}, batch, pack=pack)
-            return adapt_loss(out, batch, True)[0], out
-        return jax.jit(jax.value_and_grad(f, has_aux=True))(variables["params"])
-
-    (l0, out0), g0 = loss(full, PackBudget.of(batch, 2))  # packed: loss and gradients
-    (l1, out1), g1 = loss(sliced, PackBudget.of(batch, 2))
+    (l0, out0), g0 = _loss_and_grads(full, variables, batch, PackBudget.of(batch, 2))  # packed: loss and gradients
+    (l1, out1), g1 = _loss_and_grads(sliced, variables, batch, PackBudget.of(batch, 2))
     np.testing.assert_allclose(l1, l0, rtol=1e-5)
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g0)[0], jax.tree.leaves(g1)):
         np.testing.assert_allclose(b, a, rtol=0, atol=1e-4 * float(jnp.max(jnp.abs(a))) + 1e-12,
