@@ -168,7 +168,7 @@ struct Keys {
   int64_t G = 0, nK = 0, H = 0, scenes = 0, width = 0;  // width: padded key columns per group
   const int32_t* k_scene = nullptr;                      // (G, nK)
   std::vector<Ranges> ranges;
-  std::unique_ptr<float[]> kT, kr, vr;  // (G, H, 16 * width); (G, H, width, 16) twice
+  std::vector<float> kT, kr, vr;  // (G, H, 16 * width); (G, H, width, 16) twice (grown, kept)
 
   // The scenes' key ranges and the scratch; false when the scene ids do not ascend.
   bool index(int64_t G_, int64_t nK_, int64_t H_, int64_t scenes_, const int32_t* k_scene_) {
@@ -192,29 +192,37 @@ struct Keys {
     }
     // uninitialized but for the key blocks' padding columns (their scores must be finite);
     // no key or value row past a scene's keys is read
-    kT.reset(new float[G * H * 16 * width]);
-    kr.reset(new float[G * H * width * 16]);
-    vr.reset(new float[G * H * width * 16]);
+    const size_t size = G * H * 16 * width;
+    for (auto* v : {&kT, &kr, &vr})
+      if (v->size() < size) v->resize(size);
     for (int64_t g = 0; g < G; ++g)
       for (int64_t s = 0; s < scenes; ++s) {
         const Ranges& R = ranges[g];
         const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
         for (int64_t h = 0; h < H; ++h)
           for (int d = 0; d < 16; ++d) {
-            float* row = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s] + d * Kp;
+            float* row = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s] + d * Kp;
             std::fill(row + Kc, row + Kp, 0.f);
           }
       }
     return true;
   }
 
+  // The scratch back to the allocator when it has grown past kKeep floats (a large batch's), so
+  // that a thread keeps only a small call's between calls.
+  void trim() {
+    constexpr size_t kKeep = size_t(1) << 20;
+    for (auto* v : {&kT, &kr, &vr})
+      if (v->size() > kKeep) std::vector<float>().swap(*v);
+  }
+
   // Keys and values of key rows [j0, j1) of group g (src: its (nK, D) rows) into their
   // scene's blocks, with the consuming block's Wk, Wv and bv.
   void project(int64_t g, int64_t j0, int64_t j1, const float* src, const float* const* w) {
     const int64_t T = j1 - j0, D = H * 16;
-    std::vector<float> kp(T * D), vp(T * D);
-    matmul(src + j0 * D, D, T, D, w[Wk], D, kp.data(), D);
-    matmul(src + j0 * D, D, T, D, w[Wv], D, vp.data(), D);
+    float *kp = scratch(5, T * D), *vp = scratch(6, T * D);
+    matmul(src + j0 * D, D, T, D, w[Wk], D, kp, D);
+    matmul(src + j0 * D, D, T, D, w[Wv], D, vp, D);
     const Ranges& R = ranges[g];
     const int32_t* ks = k_scene + g * nK;
     for (int64_t t = 0; t < T;) {  // runs of rows of one scene: consecutive key columns
@@ -224,15 +232,14 @@ struct Keys {
       if (s >= 0 && s < scenes) {
         const int64_t Kp = pad16(R.k1[s] - R.k0[s]), c0 = j0 + t - R.k0[s];
         for (int64_t h = 0; h < H; ++h) {
-          float* kt = kT.get() + (g * H + h) * 16 * width + 16 * R.col[s] + c0;
+          float* kt = kT.data() + (g * H + h) * 16 * width + 16 * R.col[s] + c0;
           for (int d = 0; d < 16; ++d)
             for (int64_t i = t; i < e; ++i) kt[d * Kp + i - t] = kp[i * D + h * 16 + d];
           const __m512 bias = _mm512_loadu_ps(w[Bv] + h * 16);
           const int64_t at = ((g * H + h) * width + R.col[s] + c0) * 16;
           for (int64_t i = t; i < e; ++i) {
-            _mm512_storeu_ps(kr.get() + at + (i - t) * 16, _mm512_loadu_ps(kp.data() + i * D + h * 16));
-            _mm512_storeu_ps(vr.get() + at + (i - t) * 16,
-                             _mm512_add_ps(_mm512_loadu_ps(vp.data() + i * D + h * 16), bias));
+            _mm512_storeu_ps(kr.data() + at + (i - t) * 16, _mm512_loadu_ps(kp + i * D + h * 16));
+            _mm512_storeu_ps(vr.data() + at + (i - t) * 16, _mm512_add_ps(_mm512_loadu_ps(vp + i * D + h * 16), bias));
           }
         }
       }
@@ -258,18 +265,18 @@ struct Block {
   // scaled queries) into ctx (T, D).
   template <int Rn>
   void attend(const Keys& K, int64_t g, int64_t s, int64_t h, int64_t r, const float* qs, float* ctx,
-              std::vector<float>& sc) const {
+              float* sc) const {
     const Ranges& R = K.ranges[g];
     const int64_t Kc = R.k1[s] - R.k0[s], Kp = pad16(Kc);
     alignas(64) float qh[Rn * 16];
     for (int i = 0; i < Rn; ++i) std::memcpy(qh + 16 * i, qs + (r + i) * D + h * 16, 64);
-    const float* kt = K.kT.get() + (g * H + h) * 16 * K.width + 16 * R.col[s];
-    const float* vv = K.vr.get() + ((g * H + h) * K.width + R.col[s]) * 16;
-    dots<Rn>(qh, kt, Kp, sc.data());
+    const float* kt = K.kT.data() + (g * H + h) * 16 * K.width + 16 * R.col[s];
+    const float* vv = K.vr.data() + ((g * H + h) * K.width + R.col[s]) * 16;
+    dots<Rn>(qh, kt, Kp, sc);
     float inv[Rn];
-    exp_rows<Rn>(sc.data(), Kc, Kp, inv);
+    exp_rows<Rn>(sc, Kc, Kp, inv);
     __m512 o[Rn];
-    weighted_rows<Rn>(sc.data(), Kp, vv, Kc, o);
+    weighted_rows<Rn>(sc, Kp, vv, Kc, o);
     for (int i = 0; i < Rn; ++i)
       _mm512_storeu_ps(ctx + (r + i) * D + h * 16, _mm512_mul_ps(o[i], _mm512_set1_ps(inv[i])));
   }
@@ -281,8 +288,9 @@ struct Block {
                int64_t g) const {
     const int64_t T = i1 - i0;
     const float* xs = x + i0 * D;
-    std::vector<float> qs(T * D), ctx(T * D, 0.f), y(T * D), hmid(T * D), sc;
-    matmul(xs, D, T, D, w[Wq], D, qs.data(), D);
+    float *qs = scratch(0, T * D), *ctx = scratch(1, T * D), *y = scratch(2, T * D), *hmid = scratch(3, T * D);
+    std::fill(ctx, ctx + T * D, 0.f);
+    matmul(xs, D, T, D, w[Wq], D, qs, D);
     for (int64_t t = 0; t < T; ++t)
       for (int64_t i = 0; i < D; ++i) qs[t * D + i] = (qs[t * D + i] + w[Bq][i]) * 0.25f;
     const Ranges& R = K.ranges[g];
@@ -292,38 +300,38 @@ struct Block {
       while (e < T && q_scene[i0 + e] == s) ++e;
       if (s >= 0 && s < K.scenes && R.k1[s] > R.k0[s]) {
         const int64_t Kc = R.k1[s] - R.k0[s];
-        sc.resize(std::max(kTile * pad16(Kc), 16 * Kc));
+        float* sc = scratch(4, std::max(kTile * pad16(Kc), 16 * Kc));
         for (int64_t h = 0; h < H; ++h) {  // a head's keys and values stay in L1 across the rows
           const int64_t at = ((g * H + h) * K.width + R.col[s]) * 16;
           int64_t r = t;
           for (; r + 16 <= e; r += 16)
-            attend16(qs.data() + r * D + h * 16, D, K.kr.get() + at, K.vr.get() + at, Kc, sc.data(),
-                     ctx.data() + r * D + h * 16);
-          for (; r + kTile <= e; r += kTile) attend<kTile>(K, g, s, h, r, qs.data(), ctx.data(), sc);
+            attend16(qs + r * D + h * 16, D, K.kr.data() + at, K.vr.data() + at, Kc, sc,
+                     ctx + r * D + h * 16);
+          for (; r + kTile <= e; r += kTile) attend<kTile>(K, g, s, h, r, qs, ctx, sc);
           switch (e - r) {
-            case 3: attend<3>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
-            case 2: attend<2>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
-            case 1: attend<1>(K, g, s, h, r, qs.data(), ctx.data(), sc); break;
+            case 3: attend<3>(K, g, s, h, r, qs, ctx, sc); break;
+            case 2: attend<2>(K, g, s, h, r, qs, ctx, sc); break;
+            case 1: attend<1>(K, g, s, h, r, qs, ctx, sc); break;
             default: break;
           }
         }
       }
       t = e;
     }
-    matmul(ctx.data(), D, T, D, w[Wo], D, y.data(), D);
+    matmul(ctx, D, T, D, w[Wo], D, y, D);
     for (int64_t t = 0; t < T; ++t) {
-      float* row = y.data() + t * D;
+      float* row = y + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[Bo][i]) + xs[t * D + i];
     }
-    layer_norm_all(y.data(), D, T, D, w[N1s], w[N1b], kEps, false);
-    matmul(y.data(), D, T, D, w[W1], D, hmid.data(), D);
+    layer_norm_all(y, D, T, D, w[N1s], w[N1b], kEps, false);
+    matmul(y, D, T, D, w[W1], D, hmid, D);
     for (int64_t t = 0; t < T; ++t) {
-      float* row = hmid.data() + t * D;
+      float* row = hmid + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] += w[B1][i];
     }
-    layer_norm_all(hmid.data(), D, T, D, w[Nfs], w[Nfb], kEps, true);
+    layer_norm_all(hmid, D, T, D, w[Nfs], w[Nfb], kEps, true);
     float* o = out + i0 * D;
-    matmul(hmid.data(), D, T, D, w[W2], D, o, D);
+    matmul(hmid, D, T, D, w[W2], D, o, D);
     for (int64_t t = 0; t < T; ++t) {
       float* row = o + t * D;
       for (int64_t i = 0; i < D; ++i) row[i] = (row[i] + w[B2][i]) + y[t * D + i];
@@ -400,7 +408,8 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   const int64_t G = dx[0], nQ = dx[1], nK = dk[1], D = dx[2];
   std::vector<Block> blocks;
   if (auto err = block_weights(weights, 0, 1, D, blocks); err.failure()) return err;
-  Keys K;
+  static thread_local Keys kept;  // its scratch kept for the thread's next call
+  Keys& K = kept;  // (the helpers' chunks must see the caller's, not their own thread_local)
   if (!K.index(G, nK, D / 16, scenes, k_scene.typed_data()) || !ascending(q_scene.typed_data(), G, nQ))
     return ffi::Error::InvalidArgument("attention block: the rows' scene ids must ascend");
   const Block& B = blocks[0];
@@ -419,6 +428,7 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
       B.queries(K, qsp + g * nQ, xp + g * nQ * D, op + g * nQ * D, i0, i1, g);
     }
   });
+  K.trim();
   return ffi::Error::Success();
 }
 
@@ -451,7 +461,8 @@ static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi
   const int32_t *as = a_scene.typed_data(), *ls = l_scene.typed_data();
   // each block's keys: LA reads agents, LL and AL lanes, AA agents; two scratch sets per
   // kind, since a block writes the next one's keys while it reads its own
-  Keys keys[4];  // LA, LL, AL, AA
+  static thread_local Keys kept[4];  // their scratch kept for the thread's next call
+  Keys* keys = kept;  // LA, LL, AL, AA (the helpers' chunks must see the caller's)
   for (int k = 0; k < 4; ++k)
     if (!keys[k].index(G, k == 0 || k == 3 ? nA : nL, D / 16, scenes, k == 0 || k == 3 ? as : ls))
       return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
@@ -480,6 +491,7 @@ static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi
     blocks[b].queries(keys[kind], (on_lanes ? ls : as) + g * n, rows, rows, i0, i1, g);
     if (b + 1 < count) keys[(kind + 1) % 4].project(g, i0, i1, rows, blocks[b + 1].w);
   });
+  for (int k = 0; k < 4; ++k) keys[k].trim();
   return ffi::Error::Success();
 }
 

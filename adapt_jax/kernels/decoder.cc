@@ -53,15 +53,15 @@ struct Decoder {
 
   // y (rows, m.out) = MLP_res(x (rows, m.in)).
   static void mlp(const Mlp& m, const float* x, int64_t rows, float* y) {
-    std::vector<float> h(rows * m.M), z(rows * m.out);
-    matmul_any(x, m.in, rows, m.in, m.a, m.M, h.data(), m.M);
+    float *h = scratch(10, rows * m.M), *z = scratch(11, rows * m.out);
+    matmul_any(x, m.in, rows, m.in, m.a, m.M, h, m.M);
     for (int64_t r = 0; r < rows; ++r) {
-      float* row = h.data() + r * m.M;
+      float* row = h + r * m.M;
       for (int64_t i = 0; i < m.M; ++i) row[i] += m.ba[i];
     }
-    layer_norm_all(h.data(), m.M, rows, m.M, m.s, m.sb, kEps, true);
-    matmul_any(h.data(), m.M, rows, m.M, m.b, m.out, y, m.out);
-    matmul_any(x, m.in, rows, m.in, m.b + m.M * m.out, m.out, z.data(), m.out);
+    layer_norm_all(h, m.M, rows, m.M, m.s, m.sb, kEps, true);
+    matmul_any(h, m.M, rows, m.M, m.b, m.out, y, m.out);
+    matmul_any(x, m.in, rows, m.in, m.b + m.M * m.out, m.out, z, m.out);
     for (int64_t r = 0; r < rows; ++r)
       for (int64_t i = 0; i < m.out; ++i) y[r * m.out + i] = (m.bb[i] + y[r * m.out + i]) + z[r * m.out + i];
   }
@@ -69,18 +69,18 @@ struct Decoder {
   // MLP_res([f, e_k]) for A agents' K modes: f (A, F) once per agent, e (A, K, 2) -> y (A, K, out).
   void mode_mlp(const Mlp& m, const float* f, int64_t A, const float* e, float* y) const {
     const int64_t R = A * K, M = m.M, O = m.out;
-    std::vector<float> hf(A * M), h(R * M), yh(R * O), yf(A * O);
-    matmul_any(f, F, A, F, m.a, M, hf.data(), M);
+    float *hf = scratch(10, A * M), *h = scratch(11, R * M), *yh = scratch(12, R * O), *yf = scratch(13, A * O);
+    matmul_any(f, F, A, F, m.a, M, hf, M);
     for (int64_t r = 0; r < R; ++r) {  // (b + f W[:F]) + e W[F:]
       const float* ek = e + r * 2;
-      float* row = h.data() + r * M;
-      const float* fr = hf.data() + (r / K) * M;
+      float* row = h + r * M;
+      const float* fr = hf + (r / K) * M;
       for (int64_t i = 0; i < M; ++i)
         row[i] = (m.ba[i] + fr[i]) + (ek[0] * m.a[F * M + i] + ek[1] * m.a[(F + 1) * M + i]);
     }
-    layer_norm_all(h.data(), M, R, M, m.s, m.sb, kEps, true);
-    matmul_any(h.data(), M, R, M, m.b, O, yh.data(), O);  // ((b + h W[:M]) + f W[M:M+F]) + e W[M+F:]
-    matmul_any(f, F, A, F, m.b + M * O, O, yf.data(), O);
+    layer_norm_all(h, M, R, M, m.s, m.sb, kEps, true);
+    matmul_any(h, M, R, M, m.b, O, yh, O);  // ((b + h W[:M]) + f W[M:M+F]) + e W[M+F:]
+    matmul_any(f, F, A, F, m.b + M * O, O, yf, O);
     for (int64_t r = 0; r < R; ++r) {
       const float* ek = e + r * 2;
       for (int64_t i = 0; i < O; ++i)
@@ -91,43 +91,45 @@ struct Decoder {
 
   void chunk(int64_t g, int64_t a0, int64_t a1) const {
     const int64_t A = a1 - a0, E = 2 * K;
-    std::vector<float> f(A * F), e(A * E), r(A * E), body(A * K * 2 * (T - 1)), lg(A * K);
+    float *f = scratch(0, A * F), *e = scratch(1, A * E), *r = scratch(2, A * E), *body = scratch(3, A * K * 2 * (T - 1)),
+          *lg = scratch(4, A * K);
     for (int64_t a = 0; a < A; ++a) {
-      std::memcpy(f.data() + a * F, agents + (g * n + a0 + a) * D, D * sizeof(float));
-      std::memcpy(f.data() + a * F + D, meta + (g * n + a0 + a) * 5, 5 * sizeof(float));
+      std::memcpy(f + a * F, agents + (g * n + a0 + a) * D, D * sizeof(float));
+      std::memcpy(f + a * F + D, meta + (g * n + a0 + a) * 5, 5 * sizeof(float));
     }
     if (adaptive) {
       const int64_t H = head_mlp.out;  // = F
-      std::vector<float> w(A * H), W1(A * E * F), b1(A * E), W2(A * E * E), b2(A * E);
-      mlp(head_mlp, f.data(), A, w.data());
-      matmul_any(w.data(), H, A, H, w1, E * F, W1.data(), E * F);
-      matmul_any(w.data(), H, A, H, wb1, E, b1.data(), E);
-      matmul_any(w.data(), H, A, H, w2, E * E, W2.data(), E * E);
-      matmul_any(w.data(), H, A, H, wb2, E, b2.data(), E);
+      float *w = scratch(5, A * H), *W1 = scratch(6, A * E * F), *b1 = scratch(7, A * E), *W2 = scratch(8, A * E * E),
+            *b2 = scratch(9, A * E);
+      mlp(head_mlp, f, A, w);
+      matmul_any(w, H, A, H, w1, E * F, W1, E * F);
+      matmul_any(w, H, A, H, wb1, E, b1, E);
+      matmul_any(w, H, A, H, w2, E * E, W2, E * E);
+      matmul_any(w, H, A, H, wb2, E, b2, E);
       for (int64_t a = 0; a < A; ++a) {
         float hh[64], out[64];
-        const float* fa = f.data() + a * F;
+        const float* fa = f + a * F;
         for (int64_t o = 0; o < E; ++o)
-          hh[o] = dot_sum(W1.data() + (a * E + o) * F, bw1 + o * F, fa, F) + (b1[a * E + o] + bb1[o]);
+          hh[o] = dot_sum(W1 + (a * E + o) * F, bw1 + o * F, fa, F) + (b1[a * E + o] + bb1[o]);
         layer_norm_rows<1>(hh, E, E, n1s, n1b, kEps, true);
         for (int64_t o = 0; o < E; ++o)
-          out[o] = dot_sum(W2.data() + (a * E + o) * E, bw2 + o * E, hh, E) + (b2[a * E + o] + bb2[o]);
-        std::memcpy(e.data() + a * E, out, E * sizeof(float));
+          out[o] = dot_sum(W2 + (a * E + o) * E, bw2 + o * E, hh, E) + (b2[a * E + o] + bb2[o]);
+        std::memcpy(e + a * E, out, E * sizeof(float));
       }
     } else {
-      mlp(head_mlp, f.data(), A, e.data());
+      mlp(head_mlp, f, A, e);
     }
-    mode_mlp(refiner, f.data(), A, e.data(), r.data());  // (A, K, 2)
+    mode_mlp(refiner, f, A, e, r);  // (A, K, 2)
     for (int64_t i = 0; i < A * E; ++i) r[i] = e[i] + r[i];
-    mode_mlp(trajectory, f.data(), A, r.data(), body.data());
-    mode_mlp(prob, f.data(), A, r.data(), lg.data());
+    mode_mlp(trajectory, f, A, r, body);
+    mode_mlp(prob, f, A, r, lg);
     for (int64_t a = 0; a < A; ++a) {
       const int64_t row = g * n + a0 + a;
-      std::memcpy(endpoints + row * E, e.data() + a * E, E * sizeof(float));
-      std::memcpy(logits + row * K, lg.data() + a * K, K * sizeof(float));
+      std::memcpy(endpoints + row * E, e + a * E, E * sizeof(float));
+      std::memcpy(logits + row * K, lg + a * K, K * sizeof(float));
       for (int64_t k = 0; k < K; ++k) {
         float* tr = traj + (row * K + k) * T * 2;
-        std::memcpy(tr, body.data() + (a * K + k) * 2 * (T - 1), 2 * (T - 1) * sizeof(float));
+        std::memcpy(tr, body + (a * K + k) * 2 * (T - 1), 2 * (T - 1) * sizeof(float));
         tr[2 * (T - 1)] = r[a * E + 2 * k], tr[2 * (T - 1) + 1] = r[a * E + 2 * k + 1];
       }
     }

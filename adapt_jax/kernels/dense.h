@@ -16,6 +16,7 @@
 #include <memory>
 #include <mutex>
 #include <thread>
+#include <vector>
 
 #include <immintrin.h>
 
@@ -218,6 +219,19 @@ inline void layer_norm_all(float* x, int64_t ld, int64_t T, int64_t D, const flo
     case 1: layer_norm_rows<1>(x + t * ld, ld, D, g, b, eps, relu); break;
     default: break;
   }
+}
+
+// Per-thread scratch kept between calls: slot `slot`'s buffer of at least n elements, its
+// contents undefined (no allocation, and no zeroing, once it is large enough). Buffers
+// alive at once take distinct slots.
+constexpr int kScratchSlots = 16;
+
+template <typename T = float>
+inline T* scratch(int slot, size_t n) {
+  static thread_local std::vector<T> buffers[kScratchSlots];
+  std::vector<T>& b = buffers[slot];
+  if (b.size() < n) b.resize(n);
+  return b.data();
 }
 
 // Phases of chunks: every chunk of phase p may start once all of phase p - 1 are done. The

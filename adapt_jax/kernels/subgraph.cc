@@ -47,43 +47,44 @@ struct Subgraph {
     float* o = out + (g * S + p0) * D;
     std::fill(o, o + P * D, 0.f);
     if (T == 0) return;
-    std::vector<float> xs(T * Fc);
-    std::vector<int32_t> seg(T);
+    float* xs = scratch(0, T * Fc);
+    int32_t* seg = scratch<int32_t>(1, T);
     int64_t t = 0;
     for (int64_t p = p0; p < p1; ++p)
       for (int64_t v = 0; v < V; ++v)
         if (mask[(g * S + p) * V + v]) {
-          std::memcpy(xs.data() + t * Fc, x + ((g * S + p) * V + v) * F + lo, Fc * sizeof(float));
+          std::memcpy(xs + t * Fc, x + ((g * S + p) * V + v) * F + lo, Fc * sizeof(float));
           seg[t++] = static_cast<int32_t>(p - p0);
         }
-    const int32_t* sg = seg.data();
+    const int32_t* sg = seg;
     const int64_t Mmax = *std::max_element(M.begin(), M.end());
-    std::vector<float> hid(T * Mmax), h(T * H), pooled(P * H), table(P * Mmax), top(P * H);
+    float *hid = scratch(2, T * Mmax), *h = scratch(3, T * H), *pooled = scratch(4, P * H),
+          *table = scratch(5, P * Mmax), *top = scratch(6, P * H);
     for (int64_t l = 0; l < layers; ++l) {
       const int64_t Ml = M[l];
       if (l == 0) {
-        matmul(xs.data(), Fc, T, Fc, weight(0, 0) + row0 * Ml, Ml, hid.data(), Ml);
+        matmul(xs, Fc, T, Fc, weight(0, 0) + row0 * Ml, Ml, hid, Ml);
       } else {
-        matmul(h.data(), H, T, H, weight(l, 0), Ml, hid.data(), Ml);
-        matmul(pooled.data(), H, P, H, weight(l, 0) + H * Ml, Ml, table.data(), Ml);
+        matmul(h, H, T, H, weight(l, 0), Ml, hid, Ml);
+        matmul(pooled, H, P, H, weight(l, 0) + H * Ml, Ml, table, Ml);
       }
       const float* b1 = weight(l, 1);
       for (int64_t t = 0; t < T; ++t) {
-        float* row = hid.data() + t * Ml;
+        float* row = hid + t * Ml;
         if (l == 0) {
           for (int64_t i = 0; i < Ml; ++i) row[i] += b1[i];
         } else {
-          const float* tr = table.data() + sg[t] * Ml;
+          const float* tr = table + sg[t] * Ml;
           for (int64_t i = 0; i < Ml; ++i) row[i] = (row[i] + b1[i]) + tr[i];
         }
       }
-      layer_norm_all(hid.data(), Ml, T, Ml, weight(l, 2), weight(l, 3), kEps, true);
-      matmul(hid.data(), Ml, T, Ml, weight(l, 4), H, h.data(), H);
+      layer_norm_all(hid, Ml, T, Ml, weight(l, 2), weight(l, 3), kEps, true);
+      matmul(hid, Ml, T, Ml, weight(l, 4), H, h, H);
       const float* b2 = weight(l, 5);
-      std::fill(top.begin(), top.end(), -INFINITY);
+      std::fill(top, top + P * H, -INFINITY);
       for (int64_t t = 0; t < T; ++t) {
-        float* row = h.data() + t * H;
-        float* m = top.data() + sg[t] * H;
+        float* row = h + t * H;
+        float* m = top + sg[t] * H;
         for (int64_t i = 0; i < H; ++i) {
           row[i] += b2[i];
           m[i] = std::max(m[i], row[i]);
@@ -93,8 +94,8 @@ struct Subgraph {
     }
     for (int64_t t = 0; t < T;) {  // each polyline with vectors: [max of h, pooled]
       const int64_t p = sg[t];
-      std::memcpy(o + p * D, top.data() + p * H, H * sizeof(float));
-      std::memcpy(o + p * D + H, pooled.data() + p * H, H * sizeof(float));
+      std::memcpy(o + p * D, top + p * H, H * sizeof(float));
+      std::memcpy(o + p * D + H, pooled + p * H, H * sizeof(float));
       while (t < T && sg[t] == p) ++t;
     }
   }
