@@ -299,7 +299,9 @@ class Helpers {
   }
 
  private:
-  static constexpr auto kSpin = std::chrono::microseconds(200);
+  // Longer than the host work between two predictions (a one-scene collate takes 150-220
+  // us), so that a helper is awake for the next call's first kernel.
+  static constexpr auto kSpin = std::chrono::microseconds(1000);
 
   Helpers() {
     cpu_set_t set;
