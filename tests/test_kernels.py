@@ -273,6 +273,85 @@ def test_fused_interaction_matches_the_blocks_one_by_one(depth):
     np.testing.assert_array_equal(np.isfinite(np.asarray(out[0])), True)
 
 
+def test_fused_interaction_packs_padded_rows_itself():
+    # kernels.interaction_padded: padded scenes and their masks (holes among the real slots,
+    # a scene without lanes, one without agents), packed inside the call -> on the real slots
+    # the values of the fused call on rows that pack_rows packed (the same rows in the same
+    # order) and of the flax module, 0 on the padded ones; gradients (its VJP: the padded flax
+    # path with the kernels) those of the flax module, to the model tests' 1e-4 of their scale
+    from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
+
+    rng = np.random.default_rng(12)
+    B, A, L = 3, 11, 70
+    amask, lmask = rng.random((B, A)) < 0.7, rng.random((B, L)) < 0.8
+    lmask[1], amask[2] = False, False
+    amask, lmask = jnp.asarray(amask), jnp.asarray(lmask)
+    agents = jnp.asarray(rng.standard_normal((B, A, 128)), jnp.float32)
+    lanes = jnp.asarray(rng.standard_normal((B, L, 128)), jnp.float32)
+    fused, plain = InteractionModule(128, 8, 3, 0.1, kernels=True), InteractionModule(128, 8, 3, 0.1)
+    params = plain.init(jax.random.PRNGKey(0), agents, lanes, amask, lmask, True)["params"]
+    ga, gl = (jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in (agents, lanes))
+    ma, ml = amask[..., None], lmask[..., None]
+
+    def padded(params, agents, lanes):
+        return fused.apply({"params": params}, agents, lanes, amask, lmask, True, pack_in_kernel=True)
+
+    def flax(params, agents, lanes):
+        a, l = plain.apply({"params": params}, agents, lanes, amask, lmask, True)
+        return jnp.where(ma, a, 0), jnp.where(ml, l, 0)
+
+    def packed(params, agents, lanes):
+        (ra, pa), (rl, pl) = pack_rows(agents, amask, 1, B * A), pack_rows(lanes, lmask, 1, B * L)
+        a, l = fused.apply({"params": params}, ra, rl, pa, pl, True)
+        return unpack_rows(a, amask), unpack_rows(l, lmask)
+
+    text = jax.jit(padded).lower(params, agents, lanes).as_text()
+    assert text.count("AdaptInteractionPaddedInfer") == 1 and "gather" not in text
+    out, out_packed, out_flax = (jax.jit(f)(params, agents, lanes) for f in (padded, packed, flax))
+    _close(out, out_packed, rel=1e-6)
+    _close(out, out_flax)
+    assert float(jnp.abs(jnp.where(ma, 0, out[0])).max()) == 0.0 and float(jnp.abs(jnp.where(ml, 0, out[1])).max()) == 0.0
+    assert float(jnp.abs(out_flax[1][0]).max()) > 0.5
+
+    def grads(f):
+        loss = lambda *a: (f(*a)[0] * ga).sum() + (f(*a)[1] * gl).sum()  # noqa: E731
+        return jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(params, agents, lanes)
+
+    g1, g0 = grads(padded), grads(flax)
+    scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
+    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
+    assert float(jnp.abs(g1[1][2]).max()) == 0.0  # the agentless scene's padded agents
+
+
+def test_fused_inference_on_row_packs_gives_the_plain_models_outputs_and_gradients():
+    # deterministic calls with row packs: the interaction and the decoder in C++ on the padded
+    # rows (model/adapt.py), differentiated through their flax paths; padded agents get 0
+    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20), (4, 0), (1, 7)], pad=(2, 1, 3, 1))
+    plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
+    variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)
+
+    def value_and_grad(model, pack):
+        def loss(params):
+            out = model.apply({"params": params}, batch, pack=pack)
+            return adapt_loss(out, batch, True)[0], out
+
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
+
+    pack = PackBudget.of(batch, 2, rows=True)
+    text = jax.jit(lambda v: cpp.apply(v, batch, pack=pack)).lower(variables).as_text()
+    assert "AdaptInteractionPaddedInfer" in text and "AdaptDecoderInfer" in text
+    (l1, out1), g1 = value_and_grad(cpp, pack)
+    (l0, out0), g0 = value_and_grad(plain, PackBudget.of(batch, 2))
+    assert abs(float(l1) - float(l0)) <= 1e-5 * abs(float(l0))
+    scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
+    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
+    mask = np.asarray(batch.agent_mask)
+    for a, b in zip(out1, out0):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(a - b)[mask].max() <= 1e-4 * max(np.abs(b).max(), 1.0)
+        assert not np.any(a[~mask])
+
+
 @pytest.mark.parametrize("hidden, columns", [(128, None), (128, (118, 128)), (32, (0, 10))])
 def test_fused_subgraph_matches_the_packed_subgraph(hidden, columns):
     # 2 groups of 2 scenes of 30 polylines (some without vectors) of up to 9 vectors: chunks of

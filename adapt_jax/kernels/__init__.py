@@ -10,7 +10,8 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
 - `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
   AVX-512 register blocks (XLA runs that transposed product at about half its rate);
 - inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block`,
-  `interaction` (all of the interaction module's blocks) and `trajectory_decoder`, each
+  `interaction` (all of the interaction module's blocks; `interaction_padded` packs the real
+  rows of padded scenes itself) and `trajectory_decoder`, each
   module's whole forward pass in one call that splits its rows into chunks and shares them
   with helper threads (dense.h) when a CPU is free for them (`call_threads`); the model
   differentiates them through its own flax path.
@@ -42,6 +43,7 @@ from pathlib import Path
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from adapt_jax.model.mlp import LN_EPS
@@ -54,7 +56,7 @@ SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnR
            "attention.cc": ((), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
                                  "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",)),
-           "block.cc": ((), ("AdaptBlockInfer", "AdaptInteractionInfer")),
+           "block.cc": ((), ("AdaptBlockInfer", "AdaptInteractionInfer", "AdaptInteractionPaddedInfer")),
            "subgraph.cc": ((), ("AdaptSubgraphInfer",)),
            "decoder.cc": ((), ("AdaptDecoderInfer",))}
 
@@ -331,6 +333,17 @@ def interaction(blocks, agents: jax.Array, lanes: jax.Array, a_scene: jax.Array,
                            scenes=np.int64(scenes), threads=np.int64(call_threads())))
 
 
+def interaction_padded(blocks, agents: jax.Array, lanes: jax.Array, agent_mask: jax.Array,
+                       lane_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`interaction` on padded rows: agents (B, A, D), lanes (B, L, D) and their masks (B, A),
+    (B, L); the call packs the real rows of the B scenes itself -> (agents, lanes) after the
+    last block, 0 in the padded slots. Not differentiable by itself."""
+    weights = [_get(p, path) for p in blocks for path in BLOCK_WEIGHTS]
+    out = (jax.ShapeDtypeStruct(agents.shape, agents.dtype), jax.ShapeDtypeStruct(lanes.shape, lanes.dtype))
+    return tuple(_ffi_call("AdaptInteractionPaddedInfer", out, agents, lanes, agent_mask, lane_mask, *weights,
+                           threads=np.int64(call_threads())))
+
+
 def _get(params, path: str):
     for name in path.split("/"):
         params = params[name]
@@ -367,11 +380,13 @@ def _mlp_weights(p) -> list:
             p["layer2"]["kernel"], p["layer2"]["bias"]]
 
 
-def trajectory_decoder(params, agents: jax.Array, meta: jax.Array, modes: int, steps: int):
+def trajectory_decoder(params, agents: jax.Array, meta: jax.Array, modes: int, steps: int,
+                       mask: Optional[jax.Array] = None):
     """The forward pass of `adapt_jax.model.decoder.TrajectoryDecoder` (with refinement) in
     one C++ call shared with the helper threads: params its parameters, agents (G, n, D) and
-    meta (G, n, 5) packed agent rows -> trajectories (G, n, K, T, 2), logits (G, n, K),
-    endpoints (G, n, K, 2). Not differentiable by itself."""
+    meta (G, n, 5) agent rows (packed or padded), mask (G, n) the rows to decode (default:
+    all) -> trajectories (G, n, K, T, 2), logits (G, n, K), endpoints (G, n, K, 2), 0 in the
+    rows the mask leaves out. Not differentiable by itself."""
     head = params["endpoint_predictor"]
     if "weight_layer1" in head:  # the adaptive head
         weights = _mlp_weights(head["mlp"]) + [head[k][n] for k in ("weight_layer1", "bias1", "weight_layer2", "bias2")
@@ -381,7 +396,8 @@ def trajectory_decoder(params, agents: jax.Array, meta: jax.Array, modes: int, s
     for name in ("endpoint_refiner", "get_trajectory", "get_prob"):
         weights += _mlp_weights(params[name])
     G, n, _ = agents.shape
+    mask = jnp.ones((G, n), bool) if mask is None else mask
     out = (jax.ShapeDtypeStruct((G, n, modes, steps, 2), agents.dtype), jax.ShapeDtypeStruct((G, n, modes), agents.dtype),
            jax.ShapeDtypeStruct((G, n, modes, 2), agents.dtype))
-    return _ffi_call("AdaptDecoderInfer", out, agents, meta, *weights, modes=np.int64(modes), steps=np.int64(steps),
+    return _ffi_call("AdaptDecoderInfer", out, agents, meta, mask, *weights, modes=np.int64(modes), steps=np.int64(steps),
                      threads=np.int64(call_threads()))

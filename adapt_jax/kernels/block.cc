@@ -443,22 +443,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptBlockInfer, BlockInfer,
                                   .Attr<int64_t>("threads")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-// The interaction: agents (G, nA, D), lanes (G, nL, D) and their scene ids; weights: 17 per
-// block in schedule order (LA, LL, AL, AA; `depth` times) -> the agents and lanes after it.
-static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,
-                                   ffi::Buffer<ffi::S32> a_scene, ffi::Buffer<ffi::S32> l_scene,
-                                   ffi::RemainingArgs weights, int64_t scenes, int64_t threads,
-                                   ffi::ResultBuffer<ffi::F32> agents_out, ffi::ResultBuffer<ffi::F32> lanes_out) {
-  const auto da = agents.dimensions(), dl = lanes.dimensions();
-  if (da.size() != 3 || dl.size() != 3 || da[0] != dl[0] || da[2] != dl[2] || da[2] % 16)
-    return ffi::Error::InvalidArgument("interaction: agents (G, nA, D) and lanes (G, nL, D) with D a multiple of 16");
-  const int64_t G = da[0], nA = da[1], nL = dl[1], D = da[2];
-  const size_t count = weights.size() / kWeights;
-  if (count == 0 || count % 4 || 1 + count > static_cast<size_t>(Team::kMaxPhases))
-    return ffi::Error::InvalidArgument("interaction: 4, 8 or 12 blocks (LA, LL, AL, AA per round) expected");
-  std::vector<Block> blocks;
-  if (auto err = block_weights(weights, 0, count, D, blocks); err.failure()) return err;
-  const int32_t *as = a_scene.typed_data(), *ls = l_scene.typed_data();
+namespace {
+
+// The interaction's schedule in place on packed rows: ap (G, nA, D), lp (G, nL, D) and their
+// scene ids as, ls (G, nA), (G, nL); blocks in schedule order (LA, LL, AL, AA, `depth` times).
+ffi::Error interact(int64_t G, int64_t nA, int64_t nL, int64_t D, float* ap, float* lp, const int32_t* as,
+                    const int32_t* ls, int64_t scenes, const std::vector<Block>& blocks, int64_t threads) {
+  const size_t count = blocks.size();
   // each block's keys: LA reads agents, LL and AL lanes, AA agents; two scratch sets per
   // kind, since a block writes the next one's keys while it reads its own
   static thread_local Keys kept[4];  // their scratch kept for the thread's next call
@@ -468,9 +459,6 @@ static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi
       return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
   if (!ascending(as, G, nA) || !ascending(ls, G, nL))
     return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
-  float *ap = agents_out->typed_data(), *lp = lanes_out->typed_data();
-  std::memcpy(ap, agents.typed_data(), G * nA * D * sizeof(float));
-  std::memcpy(lp, lanes.typed_data(), G * nL * D * sizeof(float));
   const Chunks ac = Chunks::queries(nA, threads), lc = Chunks::queries(nL, threads);
   const Chunks first = Chunks::even(nA, threads, kKeyChunk);
   std::vector<int64_t> totals(1 + count);
@@ -495,6 +483,34 @@ static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi
   return ffi::Error::Success();
 }
 
+// The blocks' weights (17 per block, 4, 8 or 12 blocks).
+ffi::Error schedule_weights(ffi::RemainingArgs& weights, int64_t D, std::vector<Block>& blocks) {
+  const size_t count = weights.size() / kWeights;
+  if (count == 0 || count % 4 || 1 + count > static_cast<size_t>(Team::kMaxPhases))
+    return ffi::Error::InvalidArgument("interaction: 4, 8 or 12 blocks (LA, LL, AL, AA per round) expected");
+  return block_weights(weights, 0, count, D, blocks);
+}
+
+}  // namespace
+
+// The interaction: agents (G, nA, D), lanes (G, nL, D) and their scene ids; weights: 17 per
+// block in schedule order (LA, LL, AL, AA; `depth` times) -> the agents and lanes after it.
+static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,
+                                   ffi::Buffer<ffi::S32> a_scene, ffi::Buffer<ffi::S32> l_scene,
+                                   ffi::RemainingArgs weights, int64_t scenes, int64_t threads,
+                                   ffi::ResultBuffer<ffi::F32> agents_out, ffi::ResultBuffer<ffi::F32> lanes_out) {
+  const auto da = agents.dimensions(), dl = lanes.dimensions();
+  if (da.size() != 3 || dl.size() != 3 || da[0] != dl[0] || da[2] != dl[2] || da[2] % 16)
+    return ffi::Error::InvalidArgument("interaction: agents (G, nA, D) and lanes (G, nL, D) with D a multiple of 16");
+  const int64_t G = da[0], nA = da[1], nL = dl[1], D = da[2];
+  std::vector<Block> blocks;
+  if (auto err = schedule_weights(weights, D, blocks); err.failure()) return err;
+  float *ap = agents_out->typed_data(), *lp = lanes_out->typed_data();
+  std::memcpy(ap, agents.typed_data(), G * nA * D * sizeof(float));
+  std::memcpy(lp, lanes.typed_data(), G * nL * D * sizeof(float));
+  return interact(G, nA, nL, D, ap, lp, a_scene.typed_data(), l_scene.typed_data(), scenes, blocks, threads);
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptInteractionInfer, InteractionInfer,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
@@ -503,6 +519,74 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptInteractionInfer, InteractionInfer,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .RemainingArgs()
                                   .Attr<int64_t>("scenes")
+                                  .Attr<int64_t>("threads")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+// The interaction on padded rows: agents (B, A, D), lanes (B, L, D) and their masks (B, A), (B, L);
+// weights as for InteractionInfer -> the agents and lanes after it, 0 in the padded slots. The call
+// packs the real rows of all B scenes itself (one group, in scene order), so that no XLA op
+// gathers or scatters them.
+static ffi::Error InteractionPaddedInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,
+                                         ffi::Buffer<ffi::PRED> agent_mask, ffi::Buffer<ffi::PRED> lane_mask,
+                                         ffi::RemainingArgs weights, int64_t threads,
+                                         ffi::ResultBuffer<ffi::F32> agents_out, ffi::ResultBuffer<ffi::F32> lanes_out) {
+  const auto da = agents.dimensions(), dl = lanes.dimensions(), dma = agent_mask.dimensions(),
+             dml = lane_mask.dimensions();
+  if (da.size() != 3 || dl.size() != 3 || da[0] != dl[0] || da[2] != dl[2] || da[2] % 16 || dma.size() != 2 ||
+      dml.size() != 2 || dma[0] != da[0] || dma[1] != da[1] || dml[0] != dl[0] || dml[1] != dl[1])
+    return ffi::Error::InvalidArgument(
+        "interaction: agents (B, A, D), lanes (B, L, D) with D a multiple of 16 and masks (B, A), (B, L)");
+  const int64_t B = da[0], A = da[1], L = dl[1], D = da[2];
+  std::vector<Block> blocks;
+  if (auto err = schedule_weights(weights, D, blocks); err.failure()) return err;
+  // the packed rows (at least one: an unused row has scene id B) and their slots
+  struct Packed {
+    std::vector<float> rows;
+    std::vector<int32_t> scene;
+    std::vector<int64_t> slot;
+    int64_t n = 0;
+
+    void pack(const float* x, const bool* mask, int64_t B, int64_t S, int64_t D) {
+      slot.clear();
+      for (int64_t i = 0; i < B * S; ++i)
+        if (mask[i]) slot.push_back(i);
+      n = std::max<int64_t>(1, static_cast<int64_t>(slot.size()));
+      if (static_cast<int64_t>(rows.size()) < n * D) rows.resize(n * D);
+      scene.assign(n, static_cast<int32_t>(B));
+      for (size_t r = 0; r < slot.size(); ++r) {
+        scene[r] = static_cast<int32_t>(slot[r] / S);
+        std::memcpy(rows.data() + r * D, x + slot[r] * D, D * sizeof(float));
+      }
+      if (slot.empty()) std::fill(rows.begin(), rows.begin() + D, 0.f);
+    }
+
+    void unpack(float* out, int64_t B, int64_t S, int64_t D) const {
+      std::fill(out, out + B * S * D, 0.f);
+      for (size_t r = 0; r < slot.size(); ++r) std::memcpy(out + slot[r] * D, rows.data() + r * D, D * sizeof(float));
+    }
+  };
+  static thread_local Packed kept[2];  // kept for the thread's next call
+  Packed &pa = kept[0], &pl = kept[1];
+  pa.pack(agents.typed_data(), agent_mask.typed_data(), B, A, D);
+  pl.pack(lanes.typed_data(), lane_mask.typed_data(), B, L, D);
+  auto err = interact(1, pa.n, pl.n, D, pa.rows.data(), pl.rows.data(), pa.scene.data(), pl.scene.data(), B, blocks,
+                      threads);
+  if (err.failure()) return err;
+  pa.unpack(agents_out->typed_data(), B, A, D);
+  pl.unpack(lanes_out->typed_data(), B, L, D);
+  for (Packed* p : {&pa, &pl})  // a large batch's rows back to the allocator
+    if (p->rows.size() > (size_t(1) << 20)) std::vector<float>().swap(p->rows);
+  return ffi::Error::Success();
+}
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptInteractionPaddedInfer, InteractionPaddedInfer,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .RemainingArgs()
                                   .Attr<int64_t>("threads")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());

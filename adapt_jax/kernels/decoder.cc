@@ -1,5 +1,5 @@
-// The forward pass of adapt_jax/model/decoder.py (model.cpu_kernels, inference) on packed
-// agent rows, in one call whose chunks of agents the process's helper threads share
+// The forward pass of adapt_jax/model/decoder.py (model.cpu_kernels, inference) on the agent
+// rows a mask selects (padded or packed; the others get 0), in one call whose chunks of agents the process's helper threads share
 // (dense.h). With f = [agent feature, meta] (F = D + 5) per agent and e_k its K endpoints:
 //   adaptive head: w = MLP_res(f); W1, b1, W2, b2 = linear maps of w;
 //                  e = W2 relu(LN(W1 f + b1)) + b2       static head: e = MLP_res(f)
@@ -89,13 +89,14 @@ struct Decoder {
     }
   }
 
-  void chunk(int64_t g, int64_t a0, int64_t a1) const {
-    const int64_t A = a1 - a0, E = 2 * K;
+  // Agent rows idx[0 .. A) of the flattened (G * n) rows.
+  void chunk(const int64_t* idx, int64_t A) const {
+    const int64_t E = 2 * K;
     float *f = scratch(0, A * F), *e = scratch(1, A * E), *r = scratch(2, A * E), *body = scratch(3, A * K * 2 * (T - 1)),
           *lg = scratch(4, A * K);
     for (int64_t a = 0; a < A; ++a) {
-      std::memcpy(f + a * F, agents + (g * n + a0 + a) * D, D * sizeof(float));
-      std::memcpy(f + a * F + D, meta + (g * n + a0 + a) * 5, 5 * sizeof(float));
+      std::memcpy(f + a * F, agents + idx[a] * D, D * sizeof(float));
+      std::memcpy(f + a * F + D, meta + idx[a] * 5, 5 * sizeof(float));
     }
     if (adaptive) {
       const int64_t H = head_mlp.out;  // = F
@@ -124,7 +125,7 @@ struct Decoder {
     mode_mlp(trajectory, f, A, r, body);
     mode_mlp(prob, f, A, r, lg);
     for (int64_t a = 0; a < A; ++a) {
-      const int64_t row = g * n + a0 + a;
+      const int64_t row = idx[a];
       std::memcpy(endpoints + row * E, e + a * E, E * sizeof(float));
       std::memcpy(logits + row * K, lg + a * K, K * sizeof(float));
       for (int64_t k = 0; k < K; ++k) {
@@ -141,12 +142,14 @@ struct Decoder {
 // weights: the head's (adaptive: mlp a, ba, s, sb, b, bb, then weight_layer1, bias1,
 // weight_layer2, bias2 kernels and biases, norm1 scale and bias = 16; static: its MLP's 6),
 // then the refiner's, get_trajectory's and get_prob's 6 each.
-static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> meta, ffi::RemainingArgs weights,
+static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> meta, ffi::Buffer<ffi::PRED> mask,
+                               ffi::RemainingArgs weights,
                                int64_t modes, int64_t steps, int64_t threads, ffi::ResultBuffer<ffi::F32> traj,
                                ffi::ResultBuffer<ffi::F32> logits, ffi::ResultBuffer<ffi::F32> endpoints) {
-  const auto da = agents.dimensions(), dm = meta.dimensions();
-  if (da.size() != 3 || dm.size() != 3 || dm[0] != da[0] || dm[1] != da[1] || dm[2] != 5 || 2 * modes > 64)
-    return ffi::Error::InvalidArgument("decoder: agents (G, n, D), meta (G, n, 5), at most 32 modes");
+  const auto da = agents.dimensions(), dm = meta.dimensions(), dk = mask.dimensions();
+  if (da.size() != 3 || dm.size() != 3 || dm[0] != da[0] || dm[1] != da[1] || dm[2] != 5 || dk.size() != 2 ||
+      dk[0] != da[0] || dk[1] != da[1] || 2 * modes > 64)
+    return ffi::Error::InvalidArgument("decoder: agents (G, n, D), meta (G, n, 5), mask (G, n), at most 32 modes");
   const size_t nw = weights.size();
   if (nw != 16 + 18 && nw != 6 + 18) return ffi::Error::InvalidArgument("decoder: 34 (adaptive) or 24 weight arrays");
   std::vector<const float*> w(nw);
@@ -195,10 +198,15 @@ static ffi::Error DecoderInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F3
   ok = ok && d.head_mlp.in == d.F && d.refiner.in == d.F + 2 && d.refiner.out == 2 && d.trajectory.out == 2 * (steps - 1) &&
        d.prob.out == 1;
   if (!ok) return ffi::Error::InvalidArgument("decoder: weight shapes do not fit the agents' width, modes and steps");
-  const int64_t per = (d.n + kAgents - 1) / kAgents, total = d.G * per;
-  Team::run(threads, 1, &total, [&d, per](int, int64_t c) {
-    const int64_t g = c / per, a0 = c % per * kAgents;
-    d.chunk(g, a0, std::min(d.n, a0 + kAgents));
+  std::vector<int64_t> rows;  // the selected rows, in chunks of kAgents
+  const bool* m = mask.typed_data();
+  for (int64_t i = 0; i < d.G * d.n; ++i)
+    if (m[i]) rows.push_back(i);
+  for (auto* o : {&traj, &logits, &endpoints}) std::fill((*o)->typed_data(), (*o)->typed_data() + (*o)->element_count(), 0.f);
+  const int64_t R = static_cast<int64_t>(rows.size()), total = (R + kAgents - 1) / kAgents;
+  Team::run(threads, 1, &total, [&d, &rows, R](int, int64_t c) {
+    const int64_t a0 = c * kAgents;
+    d.chunk(rows.data() + a0, std::min(R, a0 + kAgents) - a0);
   });
   return ffi::Error::Success();
 }
@@ -207,6 +215,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptDecoderInfer, DecoderInfer,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
                                   .RemainingArgs()
                                   .Attr<int64_t>("modes")
                                   .Attr<int64_t>("steps")

@@ -6,8 +6,10 @@ All modules act on trailing axes, so the model takes a batch with any leading ba
 `pack` (static, from `PackBudget.of(batch)` on the host) runs the subgraphs on the real
 vectors only (model/subgraph.py); the result is the same function as the dense call. With
 `model.cpu_kernels`, its row budgets (`PackBudget.of(batch, rows=True)`) run the
-interaction and the decoder on the real agents and lanes only (model/interaction.py).
-Outputs at padded agent slots are not defined (that path gives them zeros).
+interaction and the decoder on the real agents and lanes only (model/interaction.py); in
+deterministic calls both are C++ calls on the padded rows and their masks (the interaction
+packs the real rows itself). Outputs at padded agent slots are not defined (those paths give
+them zeros).
 """
 from __future__ import annotations
 
@@ -183,6 +185,11 @@ class ADAPT(nn.Module):
                                OFFICIAL_AGENT_COLUMNS if official else None, deterministic)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,
                                    OFFICIAL_LANE_COLUMNS if official else None, deterministic)  # (..., L, D)
+        if pack is not None and pack.agent_rows is not None and self.interaction_module.fuses(deterministic):
+            # the C++ calls take the padded rows and their masks (the interaction packs them)
+            agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask, True,
+                                                pack_in_kernel=True)
+            return ModelOutput(*self.trajectory_decoder(agents, batch.meta, True, mask=batch.agent_mask))
         if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
             agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)

@@ -81,17 +81,26 @@ class InteractionModule(nn.Module):
                     for _ in range(self.depth)]
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 
+    def fuses(self, deterministic: bool) -> bool:
+        """Whether a call runs all blocks in one C++ call (`kernels.interaction`)."""
+        return (self.kernels and self.fused and deterministic and self.order == "iterative"
+                and self.depth <= 3 and not self.is_initializing())  # the call's 1 + 4 depth phases (dense.h: Team)
+
     def __call__(self, agents: jax.Array, lanes: jax.Array, agent_mask, lane_mask,
-                 deterministic: bool = True):
+                 deterministic: bool = True, pack_in_kernel: bool = False):
         """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes; or
         (with `kernels`) packed rows agents (G, nA, D), lanes (G, nL, D) with their
-        `PackedRows` in place of the masks."""
+        `PackedRows` in place of the masks. `pack_in_kernel` (padded (B, A, D), (B, L, D) and
+        their masks, where `fuses`): the C++ call packs the real rows itself
+        (`kernels.interaction_padded`), and the padded slots come out 0."""
+        if pack_in_kernel and self.fuses(deterministic) and not isinstance(agent_mask, PackedRows):
+            static = (self.hidden, self.num_heads, self.depth)
+            return _fused_interaction_padded(static, self.variables["params"], agents, lanes, agent_mask, lane_mask)
         if isinstance(agent_mask, PackedRows):
             if not self.kernels:
                 raise ValueError("packed rows need the C++ kernels (model.cpu_kernels)")
             ra, rl = agent_mask, lane_mask
-            if (self.fused and deterministic and self.order == "iterative" and self.depth <= 3
-                    and not self.is_initializing()):  # the call's 1 + 4 depth phases (dense.h: Team)
+            if self.fuses(deterministic):
                 static = (self.hidden, self.num_heads, self.depth, ra.scenes, ra.pad, rl.pad)
                 return _fused_interaction(static, self.variables["params"], agents, lanes, ra.scene, ra.slot,
                                           rl.scene, rl.slot)
@@ -150,3 +159,31 @@ def _fused_interaction_bwd(static, res, g):
 
 
 _fused_interaction.defvjp(_fused_interaction_fwd, _fused_interaction_bwd)
+
+
+# The same on padded rows, packed inside the C++ call (`kernels.interaction_padded`); the padded
+# slots come out 0, so their cotangents are dropped before the padded flax path.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_interaction_padded(static, params, agents, lanes, agent_mask, lane_mask):
+    from adapt_jax import kernels
+
+    depth = static[2]
+    blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
+    return kernels.interaction_padded(blocks, agents, lanes, agent_mask, lane_mask)
+
+
+def _fused_interaction_padded_fwd(static, params, *args):
+    return _fused_interaction_padded(static, params, *args), (params, args)
+
+
+def _fused_interaction_padded_bwd(static, res, g):
+    hidden, heads, depth = static
+    params, (agents, lanes, agent_mask, lane_mask) = res
+    module = InteractionModule(hidden, heads, depth, 0.0, "iterative", kernels=True, fused=False, parent=None)
+    g = (jnp.where(agent_mask[..., None], g[0], 0.0), jnp.where(lane_mask[..., None], g[1], 0.0))
+    _, vjp = jax.vjp(lambda p, a, l: module.apply({"params": p}, a, l, agent_mask, lane_mask, True),
+                     params, agents, lanes)
+    return (*vjp(g), None, None)
+
+
+_fused_interaction_padded.defvjp(_fused_interaction_padded_fwd, _fused_interaction_padded_bwd)
