@@ -196,9 +196,9 @@ def _rows(counts: np.ndarray, n: int) -> np.ndarray:
 
 
 # 2 groups of 3 scenes: a scene without keys, one without queries, unused rows at the end.
-# "few": 41 query rows (off the kernel's 18-row chunks and 4-row tiles), 23 keys (off 16);
-# "many": 320 query rows, whose chunks of 16 or 32 rows take the 16-query path (attend16),
-# runs of a scene off 16, keys off its 8-key steps.
+# "few": 41 query rows (chunks off the 4-row tiles), 23 keys (off 16); "many": 320 query rows
+# in chunks of up to 128 (kChunkRows), whose runs of a scene take the 16-query path
+# (attend16) for each 16 rows, runs and chunks off 16, keys off its 8-key steps.
 ROW_LAYOUTS = {"few": (np.array([[9, 20, 7], [15, 0, 12]]), np.array([[8, 0, 11], [5, 9, 4]]), 41, 23),
                "many": (np.array([[150, 9, 140], [0, 300, 17]]), np.array([[37, 3, 150], [5, 0, 64]]), 320, 200)}
 

@@ -30,7 +30,7 @@ namespace {
 
 using namespace adapt;
 
-constexpr int64_t kKeyChunk = 30, kQueryChunk = 18;  // rows per chunk, at most
+constexpr int64_t kChunkRows = 128;  // rows per chunk, at most (Chunks)
 constexpr int kTile = 4;  // query rows per score tile
 constexpr float kEps = 1e-5f;
 
@@ -340,26 +340,17 @@ struct Block {
   }
 };
 
-// How G groups of n rows are split into chunks: blocks of r rows after a first, shorter
-// chunk of the remainder (so that the phase does not end on it), or (r = 0) `count`
-// chunks whose sizes differ by at most one row.
+// How G groups of n rows are split into chunks: per group a multiple of the threads (one
+// chunk each where they get at most `most` rows), of sizes that differ by at most one row. A
+// chunk reads each of its block's weights once, so that the fewest chunks that keep every
+// thread busy are the fastest: for one scene's interaction (150 lanes, 20 agents, 2 threads)
+// 1.12x faster than chunks of 16 query rows (benchmark/NOTES.md, eleventh stop).
 struct Chunks {
-  int64_t n, count, r, first;
+  int64_t n, count;
 
-  // Blocks of 16 or 32 query rows (attend16) from 64 rows on (32 once every thread gets
-  // four), else `even` chunks of at most kQueryChunk.
-  static Chunks queries(int64_t n, int64_t threads) {
-    if (n < 64) return even(n, threads, kQueryChunk);
-    const int64_t r = n >= 4 * threads * 32 ? 32 : 16;
-    return {n, (n + r - 1) / r, r, n % r};
-  }
-
-  // About four chunks per thread (so that a late helper still finds work) of at least 4 and
-  // about `most` rows at most, their number a multiple of the threads where there are more.
-  static Chunks even(int64_t n, int64_t threads, int64_t most) {
-    int64_t count = std::max<int64_t>(std::min(4 * threads, (n + 3) / 4), (n + most - 1) / most);
-    if (count > threads) count = count / threads * threads;
-    return {n, std::max<int64_t>(count, 1), 0, 0};
+  static Chunks split(int64_t n, int64_t threads, int64_t most = kChunkRows) {
+    const int64_t per = std::max<int64_t>(1, threads) * most;
+    return {n, std::max<int64_t>(1, std::min(n, std::max<int64_t>(1, threads) * ((n + per - 1) / per)))};
   }
 
   int64_t total(int64_t G) const { return G * count; }
@@ -368,13 +359,7 @@ struct Chunks {
   void at(int64_t c, int64_t* g, int64_t* i0, int64_t* i1) const {
     const int64_t k = c % count;
     *g = c / count;
-    if (r == 0) {
-      *i0 = k * n / count, *i1 = (k + 1) * n / count;
-    } else if (first > 0) {
-      *i0 = k == 0 ? 0 : first + (k - 1) * r, *i1 = k == 0 ? first : first + k * r;
-    } else {
-      *i0 = k * r, *i1 = (k + 1) * r;
-    }
+    *i0 = k * n / count, *i1 = (k + 1) * n / count;
   }
 };
 
@@ -416,7 +401,7 @@ static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
   const float *xp = x.typed_data(), *kvp = kv.typed_data();
   const int32_t* qsp = q_scene.typed_data();
   float* op = out->typed_data();
-  const Chunks kc = Chunks::even(nK, threads, kKeyChunk), qc = Chunks::queries(nQ, threads);
+  const Chunks kc = Chunks::split(nK, threads), qc = Chunks::split(nQ, threads);
   const int64_t totals[2] = {kc.total(G), qc.total(G)};
   Team::run(threads, 2, totals, [&](int phase, int64_t c) {
     int64_t g, i0, i1;
@@ -459,8 +444,7 @@ ffi::Error interact(int64_t G, int64_t nA, int64_t nL, int64_t D, float* ap, flo
       return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
   if (!ascending(as, G, nA) || !ascending(ls, G, nL))
     return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
-  const Chunks ac = Chunks::queries(nA, threads), lc = Chunks::queries(nL, threads);
-  const Chunks first = Chunks::even(nA, threads, kKeyChunk);
+  const Chunks ac = Chunks::split(nA, threads), lc = Chunks::split(nL, threads), first = ac;
   std::vector<int64_t> totals(1 + count);
   totals[0] = first.total(G);
   for (size_t b = 0; b < count; ++b) totals[1 + b] = (b % 4 < 2 ? lc : ac).total(G);  // LA, LL query lanes
