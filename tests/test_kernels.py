@@ -350,6 +350,10 @@ def test_fused_inference_on_row_packs_gives_the_plain_models_outputs_and_gradien
         a, b = np.asarray(a), np.asarray(b)
         assert np.abs(a - b)[mask].max() <= 1e-4 * max(np.abs(b).max(), 1.0)
         assert not np.any(a[~mask])
+    one = jax.tree.map(lambda x: x[1], batch)  # a scene without a batch axis: the same rows
+    t = jax.jit(lambda v: cpp.apply(v, one, pack=PackBudget.of(one, 1, rows=True)).trajectories)(variables)
+    assert t.shape == out1[0].shape[1:]
+    np.testing.assert_allclose(np.asarray(t)[mask[1]], np.asarray(out1[0])[1][mask[1]], rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("hidden, columns", [(128, None), (128, (118, 128)), (32, (0, 10))])

@@ -186,10 +186,13 @@ class ADAPT(nn.Module):
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,
                                    OFFICIAL_LANE_COLUMNS if official else None, deterministic)  # (..., L, D)
         if pack is not None and pack.agent_rows is not None and self.interaction_module.fuses(deterministic):
-            # the C++ calls take the padded rows and their masks (the interaction packs them)
-            agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask, True,
-                                                pack_in_kernel=True)
-            return ModelOutput(*self.trajectory_decoder(agents, batch.meta, True, mask=batch.agent_mask))
+            # the C++ calls take the padded rows (B, S, ...) and their masks (the interaction packs them)
+            lead = batch.agent_mask.shape[:-1]
+            flat = lambda x: x.reshape(-1, *x.shape[len(lead):])  # noqa: E731
+            agents, _ = self.interaction_module(flat(agents), flat(lanes), flat(batch.agent_mask),
+                                                flat(batch.lane_mask), True, pack_in_kernel=True)
+            out = self.trajectory_decoder(agents, flat(batch.meta), True, mask=flat(batch.agent_mask))
+            return ModelOutput(*(o.reshape(*lead, *o.shape[1:]) for o in out))
         if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
             agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)
