@@ -1,6 +1,7 @@
 // The forward pass of adapt_jax/model/decoder.py (model.cpu_kernels, inference) on the agent
-// rows a mask selects (padded or packed; the others get 0), in one call whose chunks of agents the process's helper threads share
-// (dense.h). With f = [agent feature, meta] (F = D + 5) per agent and e_k its K endpoints:
+// rows a mask selects (padded or packed; the others get 0), in one call whose chunks of
+// agents the process's helper threads share (dense.h). With f = [agent feature, meta]
+// (F = D + 5) per agent and e_k its K endpoints:
 //   adaptive head: w = MLP_res(f); W1, b1, W2, b2 = linear maps of w;
 //                  e = W2 relu(LN(W1 f + b1)) + b2       static head: e = MLP_res(f)
 //   refiner:       e'_k = e_k + MLP_res([f, e_k]),
