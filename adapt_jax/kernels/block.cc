@@ -444,14 +444,14 @@ ffi::Error interact(int64_t G, int64_t nA, int64_t nL, int64_t D, float* ap, flo
       return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
   if (!ascending(as, G, nA) || !ascending(ls, G, nL))
     return ffi::Error::InvalidArgument("interaction: the rows' scene ids must ascend");
-  const Chunks ac = Chunks::split(nA, threads), lc = Chunks::split(nL, threads), first = ac;
+  const Chunks ac = Chunks::split(nA, threads), lc = Chunks::split(nL, threads);
   std::vector<int64_t> totals(1 + count);
-  totals[0] = first.total(G);
+  totals[0] = ac.total(G);
   for (size_t b = 0; b < count; ++b) totals[1 + b] = (b % 4 < 2 ? lc : ac).total(G);  // LA, LL query lanes
   Team::run(threads, static_cast<int>(1 + count), totals.data(), [&](int phase, int64_t c) {
     int64_t g, i0, i1;
     if (phase == 0) {  // the first block's keys: the agents
-      first.at(c, &g, &i0, &i1);
+      ac.at(c, &g, &i0, &i1);
       keys[0].project(g, i0, i1, ap + g * nA * D, blocks[0].w);
       return;
     }

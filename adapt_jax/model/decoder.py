@@ -40,7 +40,6 @@ class TrajectoryDecoder(nn.Module):
         K, T = self.num_modes, self.num_future
         if (inference and self.kernels and self.fused and self.refinement and agent_features.ndim == 3
                 and 2 * K <= 64 and T >= 2 and not self.is_initializing()):
-            mask = jnp.ones(agent_features.shape[:2], bool) if mask is None else mask
             return _fused_decoder((self.head, K, T, self.stop_gradient), self.variables["params"], agent_features,
                                   meta, mask)
         sg = jax.lax.stop_gradient if self.stop_gradient else (lambda x: x)
