@@ -4,7 +4,9 @@
 // scenes with a mask (AdaptAttn*) or on packed rows of scenes (AdaptRaggedAttn*). Each scene
 // runs over only its queries that see a key and its keys some query sees. Per head, tiles
 // of 4 query rows go through AVX-512 register blocks; the (Q, K) probabilities are never
-// stored: the backward pass recomputes them from the saved row max and sum. Head width 16.
+// stored: the backward pass recomputes them from the saved row max and sum (on packed rows
+// it reads the forward's dropout decisions, 16 to a word, instead of hashing them again).
+// Scratch rows start on cache lines. Head width 16.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -45,6 +47,11 @@ struct Common {
   float qscale, inv_keep;
   uint32_t thr, s0, s1;
   bool drop;
+  // The ragged kernels' dropout decisions, kept from the forward pass for the backward one:
+  // row stat (as the row statistics count them) at keep_* + stat * W, its Kp / 16 words.
+  uint16_t* keep_out = nullptr;
+  const uint16_t* keep_in = nullptr;
+  int64_t W = 0;
 };
 
 Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, bool train) {
@@ -68,7 +75,7 @@ Common common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float rate, boo
 struct Scene {
   int64_t grp = 0, hscene = 0, Kc = 0, Kp = 0;
   std::vector<int32_t> rows, cols, hrows, hcols;
-  std::vector<float> bias;
+  aligned_vector<float> bias;
   std::vector<uint8_t> seen;
 
   void pad_bias() {
@@ -201,6 +208,8 @@ __attribute__((noinline)) void forward_rows(const Common& c, const Scene& S, int
   softmax_rows<R>(s, S.bias.data() + t * S.Kp, S.Kp, m, l, false);
   if (c.drop) {
     keep_rows<R>(c, S, hash, keep);
+    if (c.keep_out)
+      for (int r = 0; r < R; ++r) std::memcpy(c.keep_out + stat[r] * c.W, keep + r * (S.Kp / 16), S.Kp / 8);
     apply_keep<R>(c, keep, S.Kp, s, s);
   }
   __m512 o[R];
@@ -234,7 +243,10 @@ __attribute__((noinline)) void backward_rows(const Common& c, const Scene& S, in
   dots<R>(qs, kT, Kp, p);
   softmax_rows<R>(p, S.bias.data() + t * Kp, Kp, m, l, true);
   if (c.drop) {  // dv_j += (p keep)_rj g_r, with dp as scratch for p keep
-    keep_rows<R>(c, S, hash, keep);
+    if (c.keep_in)
+      for (int r = 0; r < R; ++r) std::memcpy(keep + r * (Kp / 16), c.keep_in + stat[r] * c.W, Kp / 8);
+    else
+      keep_rows<R>(c, S, hash, keep);
     apply_keep<R>(c, keep, Kp, p, dp);
     add_outer<R>(dp, Kp, gv, S.Kc, dvh);
   } else {
@@ -263,8 +275,8 @@ struct Forward {
   const Common& c;
   const float *q, *k, *v;
   float *out, *mx, *sm;
-  std::vector<float> kT, vc, s;
-  std::vector<__mmask16> keep;
+  aligned_vector<float> kT, vc, s;
+  aligned_vector<__mmask16> keep;
 
   void zero() {  // queries without a key keep these
     std::fill(out, out + c.N * c.Q * c.H * 16, 0.f);
@@ -291,8 +303,8 @@ struct Backward {
   const Common& c;
   const float *q, *k, *v, *mx, *sm, *g;
   float *dq, *dk, *dv;
-  std::vector<float> kT, vT, kc, p, dp, dkh, dvh;
-  std::vector<__mmask16> keep;
+  aligned_vector<float> kT, vT, kc, p, dp, dkh, dvh;
+  aligned_vector<__mmask16> keep;
 
   void zero() {
     std::fill(dq, dq + c.N * c.Q * c.H * 16, 0.f);
@@ -326,9 +338,10 @@ struct Backward {
 };
 
 // The scenes of a ragged call: per group g, the packed query and key rows are sorted by
-// scene (ids 0 .. scenes - 1; larger ids are unused slots).
+// scene (ids 0 .. scenes - 1; larger ids are unused slots). False when a scene has more keys
+// than its kpad slots (the kept dropout decisions' rows would not hold them).
 template <class Run>
-void each_ragged_scene(const Common& c, int64_t scenes, const int32_t* q_scene, const int32_t* k_scene,
+bool each_ragged_scene(const Common& c, int64_t scenes, const int32_t* q_scene, const int32_t* k_scene,
                        const int32_t* q_slot, const int32_t* k_slot, Run& run) {
   Scene S;
   for (int64_t g = 0; g < c.N; ++g) {
@@ -338,6 +351,7 @@ void each_ragged_scene(const Common& c, int64_t scenes, const int32_t* q_scene, 
       int64_t q1 = q0, k1 = k0;
       while (q1 < c.Q && qs[q1] == s) ++q1;
       while (k1 < c.K && ks[k1] == s) ++k1;
+      if (k1 - k0 > c.kpad) return false;
       if (q1 > q0 && k1 > k0) {
         S.from_ranges(g, g * scenes + s, q0, q1, k0, k1, q_slot + g * c.Q, k_slot + g * c.K);
         run.scene(S);
@@ -345,6 +359,11 @@ void each_ragged_scene(const Common& c, int64_t scenes, const int32_t* q_scene, 
       q0 = q1, k0 = k1;
     }
   }
+  return true;
+}
+
+ffi::Error too_many_keys() {
+  return ffi::Error(ffi::ErrorCode::kInvalidArgument, "a scene of the packed keys has more rows than kpad");
 }
 
 }  // namespace
@@ -393,7 +412,15 @@ Common ragged_common(const Dims& D, const ffi::Buffer<ffi::U32>& seeds, float ra
                      int64_t kpad) {
   Common c = common(D, seeds, rate, train);
   c.qpad = qpad, c.kpad = kpad;
+  c.W = (kpad + 15) / 16;  // a scene's keys fit its kpad slots
   return c;
+}
+
+// The kept decisions: (G, H, nQ, W) words when dropping, else any size.
+ffi::Error keep_layout(const Common& c, size_t count) {
+  if (c.drop && count != static_cast<size_t>(c.N * c.H * c.Q * c.W))
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "the kept dropout decisions must be (G, H, nQ, ceil(kpad / 16))");
+  return ffi::Error::Success();
 }
 
 static ffi::Error RaggedForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
@@ -401,15 +428,18 @@ static ffi::Error RaggedForward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k
                                 ffi::Buffer<ffi::S32> q_slot, ffi::Buffer<ffi::S32> k_slot,
                                 ffi::Buffer<ffi::U32> seeds, int64_t scenes, int64_t qpad, int64_t kpad, float rate,
                                 bool train, ffi::ResultBuffer<ffi::F32> ctx, ffi::ResultBuffer<ffi::F32> row_max,
-                                ffi::ResultBuffer<ffi::F32> row_sum) {
+                                ffi::ResultBuffer<ffi::F32> row_sum, ffi::ResultBuffer<ffi::U16> keep) {
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
-  const Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  if (auto e = keep_layout(c, keep->element_count()); e.failure()) return e;
+  if (c.drop) c.keep_out = keep->typed_data();
   Forward run{c, q.typed_data(), k.typed_data(), v.typed_data(), ctx->typed_data(), row_max->typed_data(),
               row_sum->typed_data()};
   run.zero();
-  each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(), k_slot.typed_data(),
-                    run);
+  if (!each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(),
+                         k_slot.typed_data(), run))
+    return too_many_keys();
   return ffi::Error::Success();
 }
 
@@ -417,17 +447,21 @@ static ffi::Error RaggedBackward(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> 
                                  ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene,
                                  ffi::Buffer<ffi::S32> q_slot, ffi::Buffer<ffi::S32> k_slot,
                                  ffi::Buffer<ffi::U32> seeds, ffi::Buffer<ffi::F32> row_max,
-                                 ffi::Buffer<ffi::F32> row_sum, ffi::Buffer<ffi::F32> dctx, int64_t scenes,
-                                 int64_t qpad, int64_t kpad, float rate, bool train, ffi::ResultBuffer<ffi::F32> dq,
-                                 ffi::ResultBuffer<ffi::F32> dk, ffi::ResultBuffer<ffi::F32> dv) {
+                                 ffi::Buffer<ffi::F32> row_sum, ffi::Buffer<ffi::F32> dctx, ffi::Buffer<ffi::U16> keep,
+                                 int64_t scenes, int64_t qpad, int64_t kpad, float rate, bool train,
+                                 ffi::ResultBuffer<ffi::F32> dq, ffi::ResultBuffer<ffi::F32> dk,
+                                 ffi::ResultBuffer<ffi::F32> dv) {
   const Dims D = dims_of(q, k);
   if (auto e = check(D); e.failure()) return e;
-  const Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  Common c = ragged_common(D, seeds, rate, train, qpad, kpad);
+  if (auto e = keep_layout(c, keep.element_count()); e.failure()) return e;
+  if (c.drop) c.keep_in = keep.typed_data();
   Backward run{c, q.typed_data(), k.typed_data(), v.typed_data(), row_max.typed_data(), row_sum.typed_data(),
                dctx.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data()};
   run.zero();
-  each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(), k_slot.typed_data(),
-                    run);
+  if (!each_ragged_scene(c, scenes, q_scene.typed_data(), k_scene.typed_data(), q_slot.typed_data(),
+                         k_slot.typed_data(), run))
+    return too_many_keys();
   return ffi::Error::Success();
 }
 
@@ -477,7 +511,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptRaggedAttnForward, RaggedForward,
                                   .Attr<bool>("train")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::U16>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptRaggedAttnBackward, RaggedBackward,
                               ffi::Ffi::Bind()
@@ -492,6 +527,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptRaggedAttnBackward, RaggedBackward,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::U16>>()
                                   .Attr<int64_t>("scenes")
                                   .Attr<int64_t>("qpad")
                                   .Attr<int64_t>("kpad")

@@ -3,11 +3,32 @@
 // probability-weighted sums of value rows, for heads of 16 features.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
+#include <new>
+#include <vector>
 
 #include <immintrin.h>
 
 namespace adapt {
+
+// std::vector storage on 64-byte (cache-line) boundaries, so that 16-float rows are never
+// split across two lines (malloc's 16-byte alignment split every one of them).
+template <typename T>
+struct LineAligned {
+  using value_type = T;
+  LineAligned() = default;
+  template <typename U>
+  LineAligned(const LineAligned<U>&) {}
+  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
+  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(64)); }
+  template <typename U>
+  bool operator==(const LineAligned<U>&) const { return true; }
+  template <typename U>
+  bool operator!=(const LineAligned<U>&) const { return false; }
+};
+template <typename T>
+using aligned_vector = std::vector<T, LineAligned<T>>;
 
 // exp(x) for x <= 0, exactly 0 below kFloor (exp(-10000), every masked score, is 0 in
 // float32 anyway), inline so that the loops around it keep their registers: x = n·ln2 + r,
