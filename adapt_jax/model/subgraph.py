@@ -141,6 +141,10 @@ class PolylineSubgraph(nn.Module):
         x, seg, S = _pack_vectors(vectors, mask, G, n, columns)
 
         def seg_max(h):  # (G, n, D) -> (G, S + 1, D)
+            if self.kernels and h.shape[-1] % 16 == 0:
+                from adapt_jax import kernels
+
+                return kernels.segment_max(h, seg, S + 1)
             return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1,
                                                              indices_are_sorted=True))(h, seg)
 
@@ -168,7 +172,7 @@ def _pack_vectors(vectors, mask, G: int, n: int, columns):
     idx = jax.vmap(lambda m: jnp.nonzero(m, size=n, fill_value=S * V)[0])(flat)  # (G, n)
     lo, hi = held_columns(F, columns)
     x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
-    return x, (idx // V).astype(jnp.int32), S
+    return x, jax.lax.div(idx.astype(jnp.int32), jnp.int32(V)), S  # idx >= 0: no floor-division fix-ups
 
 
 # Inference (model.cpu_kernels): the packed forward in one C++ call, differentiated through
