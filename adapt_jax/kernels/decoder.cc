@@ -113,7 +113,7 @@ struct Decoder {
         const float* fa = f + a * F;
         for (int64_t o = 0; o < E; ++o)
           hh[o] = dot_sum(W1 + (a * E + o) * F, bw1 + o * F, fa, F) + (b1[a * E + o] + bb1[o]);
-        layer_norm_rows<1>(hh, E, E, n1s, n1b, kEps, true);
+        layer_norm_rows<1>(hh, hh, E, E, n1s, n1b, kEps, true);
         for (int64_t o = 0; o < E; ++o)
           out[o] = dot_sum(W2 + (a * E + o) * E, bw2 + o * E, hh, E) + (b2[a * E + o] + bb2[o]);
         std::memcpy(e + a * E, out, E * sizeof(float));

@@ -144,35 +144,15 @@ inline void matmul_any(const float* x, int64_t ldx, int64_t T, int64_t I, const 
   }
 }
 
-// LayerNorm of one row, the formulas of adapt_jax/model/mlp.py (layer_norm.cc's forward and
-// the fused kernels): out = (x - mean) * (rstd * g) + b, rstd = 1 / sqrt(E[(x - mean)^2] + eps),
-// then max(out, 0) when relu (NaN stays NaN, as in XLA); out may be x. Returns rstd.
-inline float layer_norm_row(const float* x, float* out, int64_t D, const float* g, const float* b, float eps,
-                            bool relu) {
-  float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-  for (int64_t i = 0; i < D; ++i) sum += x[i];
-  const float mean = sum / D;
-  float sq = 0.f;
-#pragma omp simd reduction(+ : sq)
-  for (int64_t i = 0; i < D; ++i) {
-    const float c = x[i] - mean;
-    sq += c * c;
-  }
-  const float rstd = 1.f / std::sqrt(sq / D + eps);
-  for (int64_t i = 0; i < D; ++i) out[i] = (x[i] - mean) * (rstd * g[i]) + b[i];
-  if (relu)
-    for (int64_t i = 0; i < D; ++i) out[i] = std::max(out[i], 0.f);
-  return rstd;
-}
-
-// layer_norm_row for R rows of ld floats at once, in place, their reductions interleaved
-// so that each row's chains of adds overlap the others'; a last block of fewer than 16
-// columns is masked. The mean, variance and scale are layer_norm_row's; relu keeps NaN,
-// as there.
+// LayerNorm of R rows of ld floats at once, the formulas of adapt_jax/model/mlp.py (the
+// training kernels of layer_norm.cc and the fused ones): y = (x - mean) * (rstd * g) + b,
+// rstd = 1 / sqrt(E[(x - mean)^2] + eps), then max(y, 0) when relu (NaN stays NaN, as in
+// XLA); y may be x. The rows' reductions are interleaved so that each row's chains of adds
+// overlap the others'; a last block of fewer than 16 columns is masked. rstd_out (R,): the
+// rows' rstd, when given.
 template <int R>
-inline void layer_norm_rows(float* __restrict x, int64_t ld, int64_t D, const float* g, const float* b, float eps,
-                            bool relu) {
+inline void layer_norm_rows(const float* x, float* y, int64_t ld, int64_t D, const float* g, const float* b,
+                            float eps, bool relu, float* rstd_out = nullptr) {
   const int64_t full = D / 16 * 16;
   const __mmask16 tail = static_cast<__mmask16>((1u << (D - full)) - 1u);
   __m512 acc[R], mv[R];
@@ -194,31 +174,40 @@ inline void layer_norm_rows(float* __restrict x, int64_t ld, int64_t D, const fl
       acc[r] = _mm512_fmadd_ps(c, c, acc[r]);
     }
   for (int r = 0; r < R; ++r) rstd[r] = 1.f / std::sqrt(_mm512_reduce_add_ps(acc[r]) / D + eps);
+  if (rstd_out)
+    for (int r = 0; r < R; ++r) rstd_out[r] = rstd[r];
   const __m512 zero = _mm512_setzero_ps();
   for (int64_t j = 0; j < D; j += 16) {
     const __mmask16 m = j < full ? static_cast<__mmask16>(0xFFFF) : tail;
     const __m512 gj = _mm512_maskz_loadu_ps(m, g + j), bj = _mm512_maskz_loadu_ps(m, b + j);
     for (int r = 0; r < R; ++r) {
-      float* p = x + r * ld + j;
-      __m512 o = _mm512_fmadd_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, p), mv[r]),
+      __m512 o = _mm512_fmadd_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, x + r * ld + j), mv[r]),
                                  _mm512_mul_ps(_mm512_set1_ps(rstd[r]), gj), bj);
       if (relu) o = _mm512_max_ps(zero, o);  // NaN (the second operand) stays NaN
-      _mm512_mask_storeu_ps(p, m, o);
+      _mm512_mask_storeu_ps(y + r * ld + j, m, o);
     }
   }
 }
 
-// layer_norm_rows over T rows in groups of 4.
-inline void layer_norm_all(float* x, int64_t ld, int64_t T, int64_t D, const float* g, const float* b, float eps,
-                           bool relu) {
+// layer_norm_rows over T rows in groups of 4, x to y; rstd (T,) when given.
+inline void layer_norm_all(const float* x, float* y, float* rstd, int64_t ld, int64_t T, int64_t D, const float* g,
+                           const float* b, float eps, bool relu) {
   int64_t t = 0;
-  for (; t + 4 <= T; t += 4) layer_norm_rows<4>(x + t * ld, ld, D, g, b, eps, relu);
+  for (; t + 4 <= T; t += 4)
+    layer_norm_rows<4>(x + t * ld, y + t * ld, ld, D, g, b, eps, relu, rstd ? rstd + t : nullptr);
+  float* rt = rstd ? rstd + t : nullptr;
   switch (T - t) {
-    case 3: layer_norm_rows<3>(x + t * ld, ld, D, g, b, eps, relu); break;
-    case 2: layer_norm_rows<2>(x + t * ld, ld, D, g, b, eps, relu); break;
-    case 1: layer_norm_rows<1>(x + t * ld, ld, D, g, b, eps, relu); break;
+    case 3: layer_norm_rows<3>(x + t * ld, y + t * ld, ld, D, g, b, eps, relu, rt); break;
+    case 2: layer_norm_rows<2>(x + t * ld, y + t * ld, ld, D, g, b, eps, relu, rt); break;
+    case 1: layer_norm_rows<1>(x + t * ld, y + t * ld, ld, D, g, b, eps, relu, rt); break;
     default: break;
   }
+}
+
+// In place.
+inline void layer_norm_all(float* x, int64_t ld, int64_t T, int64_t D, const float* g, const float* b, float eps,
+                           bool relu) {
+  layer_norm_all(x, x, nullptr, ld, T, D, g, b, eps, relu);
 }
 
 // Per-thread scratch kept between calls: slot `slot`'s buffer of at least n elements, its

@@ -6,6 +6,8 @@
 #include <cmath>
 #include <cstdint>
 
+#include <immintrin.h>
+
 #include "xla/ffi/api/ffi.h"
 #include "dense.h"
 
@@ -22,10 +24,56 @@ static ffi::Error LnForward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> scale
   const float* b = bias.typed_data();
   float* ys = y->typed_data();
   float* rs = rstd_out->typed_data();
-  for (int64_t r = 0; r < R; ++r) {
-    rs[r] = adapt::layer_norm_row(xs + r * D, ys + r * D, D, g, b, eps, relu);
-  }
+  adapt::layer_norm_all(xs, ys, rs, D, R, D, g, b, eps, relu);  // 4 rows at a time
   return ffi::Error::Success();
+}
+
+// ln_backward's rows r0 .. r0 + R - 1 at once when D is a multiple of 16 (their reductions
+// interleaved), adding to ds and db in row order as the loop below does.
+template <int R>
+static void ln_backward_rows(const float* xs, const float* rs, const float* sc, const float* relu_out,
+                             const float* dys, int64_t D, int64_t r0, float* dxs, float* ds, float* db) {
+  __m512 acc[R], mean[R], rstd[R], mg[R], mgx[R];
+  const __m512 zero = _mm512_setzero_ps();
+  auto dy = [&](int r, int64_t j) {  // the ReLU's gradient applied
+    const __m512 d = _mm512_loadu_ps(dys + (r0 + r) * D + j);
+    if (!relu_out) return d;
+    return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(_mm512_loadu_ps(relu_out + (r0 + r) * D + j), zero, _CMP_GT_OQ), d);
+  };
+  for (int r = 0; r < R; ++r) acc[r] = zero;
+  for (int64_t j = 0; j < D; j += 16)
+    for (int r = 0; r < R; ++r) acc[r] = _mm512_add_ps(acc[r], _mm512_loadu_ps(xs + (r0 + r) * D + j));
+  for (int r = 0; r < R; ++r) {
+    mean[r] = _mm512_set1_ps(_mm512_reduce_add_ps(acc[r]) / D);
+    rstd[r] = _mm512_set1_ps(rs[r0 + r]);
+    mg[r] = mgx[r] = zero;
+  }
+  for (int64_t j = 0; j < D; j += 16) {
+    const __m512 scj = _mm512_loadu_ps(sc + j);
+    __m512 dsj = _mm512_loadu_ps(ds + j), dbj = _mm512_loadu_ps(db + j);
+    for (int r = 0; r < R; ++r) {
+      const __m512 xhat = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(xs + (r0 + r) * D + j), mean[r]), rstd[r]);
+      const __m512 d = dy(r, j), gi = _mm512_mul_ps(d, scj);
+      mg[r] = _mm512_add_ps(mg[r], gi);
+      mgx[r] = _mm512_add_ps(mgx[r], _mm512_mul_ps(gi, xhat));
+      dsj = _mm512_add_ps(dsj, _mm512_mul_ps(d, xhat));
+      dbj = _mm512_add_ps(dbj, d);
+    }
+    _mm512_storeu_ps(ds + j, dsj);
+    _mm512_storeu_ps(db + j, dbj);
+  }
+  for (int r = 0; r < R; ++r) {
+    mg[r] = _mm512_set1_ps(_mm512_reduce_add_ps(mg[r]) / D);
+    mgx[r] = _mm512_set1_ps(_mm512_reduce_add_ps(mgx[r]) / D);
+  }
+  for (int64_t j = 0; j < D; j += 16) {
+    const __m512 scj = _mm512_loadu_ps(sc + j);
+    for (int r = 0; r < R; ++r) {
+      const __m512 xhat = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(xs + (r0 + r) * D + j), mean[r]), rstd[r]);
+      const __m512 g = _mm512_sub_ps(_mm512_sub_ps(_mm512_mul_ps(dy(r, j), scj), mg[r]), _mm512_mul_ps(xhat, mgx[r]));
+      _mm512_storeu_ps(dxs + (r0 + r) * D + j, _mm512_mul_ps(rstd[r], g));
+    }
+  }
 }
 
 // dx = rstd * (g - mean(g) - xhat * mean(g * xhat)), g = dy * scale; xhat from x and rstd.
@@ -47,7 +95,10 @@ static ffi::Error ln_backward(const ffi::Buffer<ffi::F32>& x, const ffi::Buffer<
   for (int64_t i = 0; i < D; ++i) { ds[i] = 0.f; db[i] = 0.f; }
   float xhat[1024], masked[1024];
   if (D > 1024) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "D > 1024");
-  for (int64_t r = 0; r < R; ++r) {
+  int64_t r = 0;
+  if (D % 16 == 0)
+    for (; r + 4 <= R; r += 4) ln_backward_rows<4>(xs, rs, sc, relu_out, dys, D, r, dxs, ds, db);
+  for (; r < R; ++r) {
     const float* row = xs + r * D;
     const float* d = dys + r * D;
     if (relu_out) {
