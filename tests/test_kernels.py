@@ -1,7 +1,7 @@
 """The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
-LayerNorm, the attention core with its hashed dropout, the fused inference attention block,
-interaction, polyline subgraph and trajectory decoder, and the whole model (also on narrow
-batches), values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
+LayerNorm, the attention core with its hashed dropout, the subgraph's segment max, the fused
+inference attention block, interaction, polyline subgraph and trajectory decoder, and the
+whole model (also on narrow batches), values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
 rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
 gradients 1e-4 of the largest, as the torch parity tests."""
 from __future__ import annotations
@@ -139,12 +139,13 @@ def test_model_with_cpu_kernels_computes_the_same_function(packed):
     assert np.abs(np.asarray(t1) - np.asarray(t0))[mask].max() <= 1e-4
 
 
-@pytest.mark.parametrize("deterministic", [True, False])
-def test_packed_attention_kernel_matches_the_padded_one(deterministic):
+@pytest.mark.parametrize("deterministic, Q, K", [(True, 9, 6), (False, 9, 6), (False, 30, 40)])
+def test_packed_attention_kernel_matches_the_padded_one(deterministic, Q, K):
     # 2 groups of 3 scenes (one without keys, one without queries), unused budget rows at the
     # end: the packed call gives the real rows the padded call's values, dropout and gradients
+    # (the backward pass reads the forward's kept dropout decisions: 1 or 3 words per row)
     rng = np.random.default_rng(4)
-    G, S, Q, K, H = 2, 3, 9, 6, 2
+    G, S, H = 2, 3, 2
     q_real = rng.random((G, S, Q)) < 0.6
     k_real = rng.random((G, S, K)) < 0.7
     k_real[0, 1] = False
@@ -186,6 +187,34 @@ def test_packed_attention_kernel_matches_the_padded_one(deterministic):
     g_real = jnp.where(jnp.asarray(q_real.reshape(G * S, Q))[:, :, None, None], g, 0.0)
     g_packed = take(g_real, qi) * (jnp.asarray(qi) < real.shape[1])[..., None, None]
     _close(vjp1(g_packed), vjp0(g_real))
+
+
+@pytest.mark.parametrize("D", [64, 16])
+def test_segment_max_kernel_matches_jax_segment_max_with_its_ties(D):
+    # sorted segments as the packed subgraph has them (empty ones, unused rows in the last),
+    # values on a coarse grid so that many rows tie for a segment's max: the gradient splits
+    # among them as JAX's does
+    rng = np.random.default_rng(6)
+    G, n, S = 2, 300, 40
+    seg = np.sort(rng.integers(0, S, (G, n)), axis=1).astype(np.int32)
+    seg[:, -20:] = S
+    seg[1, seg[1] == 3] = 4  # segment 3 of group 1 empty
+    h = jnp.asarray(np.round(4 * rng.standard_normal((G, n, D))) / 4, jnp.float32)
+    g = jnp.asarray(rng.standard_normal((G, S + 1, D)), jnp.float32)
+
+    def want(h):
+        return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1, indices_are_sorted=True))(h, seg)
+
+    y0, vjp0 = jax.vjp(want, h)
+    y, vjp = jax.vjp(lambda h: kernels.segment_max(h, jnp.asarray(seg), S + 1), h)
+    out = np.asarray(y0)
+    ties = (np.asarray(h) == np.take_along_axis(out, seg[..., None], axis=1)).reshape(G, n, D)
+    assert (np.stack([np.bincount(s, minlength=S + 1) for s in seg]) > 0).sum() < G * (S + 1)  # an empty one
+    assert ties.sum() > G * S * D  # more maxima than segments and columns: ties
+    np.testing.assert_array_equal(np.asarray(y), out)
+    np.testing.assert_array_equal(np.asarray(vjp(g)[0]), np.asarray(vjp0(g)[0]))
+    np.testing.assert_array_equal(np.asarray(jax.jit(kernels.segment_max, static_argnums=2)(h, jnp.asarray(seg), S + 1)),
+                                  out)
 
 
 def _rows(counts: np.ndarray, n: int) -> np.ndarray:

@@ -5,10 +5,12 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
   formulas of `adapt_jax.model.mlp.layer_norm_fn`; `layer_norm_relu` with the MLP's ReLU;
 - `attention_core`: scores, additive key mask, softmax, the hashed dropout of
   `adapt_jax.model.dropout` and probabilities times values, forward and backward, per head
-  in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities, and
+  in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities (on
+  packed rows the backward pass reads the forward's dropout decisions, a bit per pair), and
   only over the keys and queries of each scene that the mask lets meet;
 - `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
   AVX-512 register blocks (XLA runs that transposed product at about half its rate);
+- `segment_max`: the packed subgraph's per-polyline max and its gradient;
 - inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block`,
   `interaction` (all of the interaction module's blocks; `interaction_padded` packs the real
   rows of padded scenes itself) and `trajectory_decoder`, each
@@ -56,6 +58,7 @@ SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnR
            "attention.cc": ((), ("AdaptAttnForward", "AdaptAttnBackward", "AdaptRaggedAttnForward",
                                  "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",)),
+           "segment_max.cc": ((), ("AdaptSegMaxForward", "AdaptSegMaxBackward")),
            "block.cc": ((), ("AdaptBlockInfer", "AdaptInteractionInfer", "AdaptInteractionPaddedInfer")),
            "subgraph.cc": ((), ("AdaptSubgraphInfer",)),
            "decoder.cc": ((), ("AdaptDecoderInfer",))}
@@ -223,7 +226,10 @@ attention_core.defvjp(_attn_forward, _attn_backward)
 def _weight_grad(x, g):
     """xᵀ g over all leading axes: x (..., I), g (..., O) -> (I, O)."""
     x2, g2 = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
-    return _ffi_call("AdaptWeightGrad", jax.ShapeDtypeStruct((x.shape[-1], g.shape[-1]), x.dtype), x2, g2)
+    I, O = x2.shape[1], g2.shape[1]
+    if O < 64 <= I:  # narrow outputs (the decoder's heads) run ~2-5x faster as (gᵀ x)ᵀ: same sums
+        return _ffi_call("AdaptWeightGrad", jax.ShapeDtypeStruct((O, I), x.dtype), g2, x2).T
+    return _ffi_call("AdaptWeightGrad", jax.ShapeDtypeStruct((I, O), x.dtype), x2, g2)
 
 
 def _matmul_forward(x, w):
@@ -245,25 +251,53 @@ def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
 matmul.defvjp(_matmul_forward, _matmul_backward)
 
 
+# --------------------------------------------------------------------------- segment max
+
+
+def _segment_max_forward(h, seg, segments):
+    out = _ffi_call("AdaptSegMaxForward", jax.ShapeDtypeStruct((h.shape[0], segments, h.shape[2]), h.dtype), h, seg,
+                    segments=np.int64(segments))
+    return out, (h, seg, out)
+
+
+def _segment_max_backward(segments, res, g):
+    h, seg, out = res
+    return _ffi_call("AdaptSegMaxBackward", jax.ShapeDtypeStruct(h.shape, h.dtype), h, seg, out, g), None
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def segment_max(h: jax.Array, seg: jax.Array, segments: int) -> jax.Array:
+    """`jax.ops.segment_max` per group, with its gradient (ties share it equally): h (G, n,
+    D) with D a multiple of 16, seg (G, n) int32 in [0, segments) -> (G, segments, D), -inf
+    for empty segments."""
+    return _segment_max_forward(h, seg, segments)[0]
+
+
+segment_max.defvjp(_segment_max_forward, _segment_max_backward)
+
+
 # --------------------------------------------------------------------------- packed attention
 
 
 def _ragged_forward(q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, scenes, qpad, kpad, rate, train):
     G, nQ, H, _ = q.shape
     stats = jax.ShapeDtypeStruct((G, H, nQ), q.dtype)
-    out = (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats)
-    ctx, row_max, row_sum = _ffi_call("AdaptRaggedAttnForward", out, q, k, v, q_scene, k_scene, q_slot, k_slot, seeds,
-                                      scenes=np.int64(scenes), qpad=np.int64(qpad), kpad=np.int64(kpad),
-                                      rate=np.float32(rate), train=bool(train))
-    return ctx, (q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum)
+    # the dropout decisions, 16 keys a word, kept for the backward pass (which would
+    # otherwise hash them again: 10-15 % of its time)
+    kept = (G, H, nQ, -(-kpad // 16)) if train and rate > 0.0 else (1,)
+    out = (jax.ShapeDtypeStruct(q.shape, q.dtype), stats, stats, jax.ShapeDtypeStruct(kept, jnp.uint16))
+    ctx, row_max, row_sum, keep = _ffi_call("AdaptRaggedAttnForward", out, q, k, v, q_scene, k_scene, q_slot, k_slot,
+                                            seeds, scenes=np.int64(scenes), qpad=np.int64(qpad), kpad=np.int64(kpad),
+                                            rate=np.float32(rate), train=bool(train))
+    return ctx, (q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum, keep)
 
 
 def _ragged_backward(scenes, qpad, kpad, rate, train, res, g):
-    q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum = res
+    q, k, v, q_scene, k_scene, q_slot, k_slot, seeds, row_max, row_sum, keep = res
     out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (q, k, v))
     dq, dk, dv = _ffi_call("AdaptRaggedAttnBackward", out, q, k, v, q_scene, k_scene, q_slot, k_slot, seeds,
-                           row_max, row_sum, g, scenes=np.int64(scenes), qpad=np.int64(qpad), kpad=np.int64(kpad),
-                           rate=np.float32(rate), train=bool(train))
+                           row_max, row_sum, g, keep, scenes=np.int64(scenes), qpad=np.int64(qpad),
+                           kpad=np.int64(kpad), rate=np.float32(rate), train=bool(train))
     return dq, dk, dv, None, None, None, None, None
 
 

@@ -27,7 +27,8 @@ LN_EPS = 1e-5  # torch's LayerNorm default
 
 @dataclasses.dataclass(frozen=True)
 class Gathered:
-    """The part table (..., S, D) taken at index (..., n) along axis -2 -> (..., n, D)."""
+    """The part table (..., S, D) taken at index (..., n) along axis -2 -> (..., n, D);
+    every index in [0, S) (unchecked: XLA then gathers without bounds tests)."""
 
     table: jax.Array
     index: jax.Array
@@ -37,7 +38,8 @@ class Gathered:
         return self.table.shape[-1]
 
     def times(self, kernel: jax.Array, matmul=jnp.matmul) -> jax.Array:
-        return jnp.take_along_axis(matmul(self.table, kernel), self.index[..., None], axis=-2)
+        return jnp.take_along_axis(matmul(self.table, kernel), self.index[..., None], axis=-2,
+                                   mode="promise_in_bounds")
 
 
 @dataclasses.dataclass(frozen=True)
