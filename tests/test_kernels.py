@@ -215,6 +215,8 @@ def test_segment_max_kernel_matches_jax_segment_max_with_its_ties(D):
     np.testing.assert_array_equal(np.asarray(vjp(g)[0]), np.asarray(vjp0(g)[0]))
     np.testing.assert_array_equal(np.asarray(jax.jit(kernels.segment_max, static_argnums=2)(h, jnp.asarray(seg), S + 1)),
                                   out)
+    bad = h.at[0, 0, 0].set(jnp.nan).at[0, 1, 1].set(jnp.nan)  # a NaN first or later in its segment stays
+    np.testing.assert_array_equal(np.asarray(kernels.segment_max(bad, jnp.asarray(seg), S + 1)), np.asarray(want(bad)))
 
 
 def _rows(counts: np.ndarray, n: int) -> np.ndarray:

@@ -49,8 +49,11 @@ static ffi::Error SegMaxForward(ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::S32> s
       if (s < 0 || s >= segments) return bad_segment();
       float* o = os + (g * segments + s) * D;
       const float* x = hs + (g * n + i) * D;
-      for (int64_t d = 0; d < D; d += 16)
-        _mm512_storeu_ps(o + d, _mm512_max_ps(_mm512_loadu_ps(o + d), _mm512_loadu_ps(x + d)));
+      for (int64_t d = 0; d < D; d += 16) {  // a NaN stays, as XLA's max keeps it
+        const __m512 a = _mm512_loadu_ps(o + d);
+        const __m512 m = _mm512_max_ps(a, _mm512_loadu_ps(x + d));  // x where either is NaN
+        _mm512_storeu_ps(o + d, _mm512_mask_mov_ps(m, _mm512_cmp_ps_mask(a, a, _CMP_UNORD_Q), a));
+      }
     }
   return ffi::Error::Success();
 }
