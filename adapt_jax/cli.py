@@ -191,7 +191,8 @@ def cmd_eval(args) -> int:
     from adapt_jax.checkpoint import restore_for_inference
     from adapt_jax.evaluate import evaluate, format_table
     from adapt_jax.train import (Subset, _clean, _step_key, batch_putter, bucket_spec, build_datasets,
-                                 check_batch_size, compiled_steps, eval_batches, make_mesh, replicate)
+                                 check_batch_size, compiled_steps, eval_batches, make_mesh, reads_narrow,
+                                 replicate)
 
     if args.batch_size is not None and args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
@@ -211,11 +212,25 @@ def cmd_eval(args) -> int:
     mesh = make_mesh()  # data-parallel like training (and the same compiled step)
     batch_size = args.batch_size or cfg.train.batch_size
     check_batch_size(batch_size, mesh, "--batch-size")
-    step = compiled_steps(cfg.model, _step_key(cfg.train), mesh).eval_step
-    with eval_batches(scenes, batch_size, bucket_spec(cfg.data)) as batches:
+    from adapt_jax.model.adapt import resolve_cpu_kernels
+
+    import time
+
+    import jax
+
+    from adapt_jax.train import _version, git_commit
+
+    t0 = time.perf_counter()
+    model_cfg, kernels_off = resolve_cpu_kernels(cfg.model)
+    step = compiled_steps(model_cfg, _step_key(cfg.train), mesh).eval_step
+    with eval_batches(scenes, batch_size, bucket_spec(cfg.data), reads_narrow(cfg.model)) as batches:
         res = evaluate(step, replicate(variables, mesh), batches, multi_agent=cfg.train.multi_agent,
                        put=batch_putter(mesh))
     out = _clean(res.to_json())
+    out["runtime"] = dict(cpu_kernels=bool(model_cfg.cpu_kernels), cpu_kernels_off_reason=kernels_off,
+                          devices=int(mesh.devices.size), device_kind=jax.devices()[0].device_kind,
+                          batch_size=batch_size, wall_s=time.perf_counter() - t0, jax=jax.__version__,
+                          flax=_version("flax"), commit=git_commit(), checkpoint=str(args.checkpoint))
     print(format_table(out))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -240,7 +255,7 @@ def cmd_predict(args) -> int:
     from adapt_jax.data import batches as make_batches
     from adapt_jax.evaluate import Example, make_predict_step
     from adapt_jax.loss import scored_mask
-    from adapt_jax.model.adapt import ADAPT
+    from adapt_jax.model.adapt import ADAPT, resolve_cpu_kernels
     from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, replicate
 
     fmt = _check_format(args.format)
@@ -255,7 +270,7 @@ def cmd_predict(args) -> int:
         raise CLIError(f"{path}: no scenes to predict")
     mesh = make_mesh()  # the batch sharded over the devices, like eval
     check_batch_size(args.batch_size, mesh, "--batch-size")
-    step = make_predict_step(ADAPT(cfg.model), mesh)
+    step = make_predict_step(ADAPT(resolve_cpu_kernels(cfg.model)[0]), mesh)
     variables, put = replicate(variables, mesh), batch_putter(mesh)
     multi = cfg.train.multi_agent
     rows: dict[str, list] = {k: [] for k in ("scene_index", "agent_id", "scored", "is_focal",
@@ -336,10 +351,11 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    if argv is None:  # the program itself (not a call from Python): malloc set up for XLA
-        from adapt_jax.runtime import reexec_with_malloc_tuning
+    if argv is None:  # the program itself (not a call from Python): malloc and devices set up for XLA
+        from adapt_jax.runtime import reexec_with_malloc_tuning, set_host_devices
 
         reexec_with_malloc_tuning()
+        set_host_devices()
     raw = list(sys.argv[1:] if argv is None else argv)
     if raw[:1] == ["benchmark"]:  # its own parser (scripts/benchmark.py takes the same options)
         code = _benchmark(raw[1:])

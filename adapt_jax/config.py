@@ -57,6 +57,7 @@ class DataConfig:
     augment_drop_static: bool = True  # drop non-focal agents that moved < 1 m with p = 0.1
     extra_focals: bool = False  # also train on each fully observed agent that moved > 6 m as focal
     cache_dir: Optional[str] = None  # preprocessing cache (adapt_jax.data.cached); None: in memory
+    in_memory: bool = True  # read the whole cache into memory once (narrow vectors: ~1.5 GB for INTERACTION)
     prefetch: int = 4  # batches built ahead by the background thread
 
 
@@ -65,6 +66,8 @@ class TrainConfig:
     batch_size: int = 64  # global batch (split over the devices)
     learning_rate: float = 1e-4
     num_steps: int = 10000
+    # set: num_steps = ceil(num_epochs * training scenes / batch_size), fixed when the data is read
+    num_epochs: Optional[float] = None
     milestones: tuple[float, ...] = (0.7, 0.9)  # fractions of num_steps where lr *= gamma
     gamma: float = 0.15
     seed: int = 0  # parameter init, dropout and data order
@@ -175,7 +178,7 @@ def parse_value(text: str, tp, key: str):
     """Override text -> a value of type `tp` (ConfigError naming `key` if it does not fit)."""
     opt, inner = _is_optional(tp)
     if opt:
-        if text.strip().lower() in ("none", "null"):
+        if text.strip().lower() in ("none", "null") or (inner is bool and text.strip().lower() == "auto"):
             return None
         return parse_value(text, inner, key)
     if typing.get_origin(tp) is tuple:
@@ -296,6 +299,8 @@ def validate_config(cfg: Config) -> Config:
     if t.microbatch_size is not None and (t.microbatch_size < 1 or t.batch_size % t.microbatch_size):
         raise ConfigError(f"train.microbatch_size must divide train.batch_size={t.batch_size}, "
                           f"got {t.microbatch_size}")
+    if t.num_epochs is not None and t.num_epochs <= 0:
+        raise ConfigError(f"train.num_epochs must be > 0, got {t.num_epochs}")
     if t.learning_rate <= 0:
         raise ConfigError(f"train.learning_rate must be > 0, got {t.learning_rate}")
     from adapt_jax.evaluate import eval_keys

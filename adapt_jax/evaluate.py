@@ -27,7 +27,10 @@ from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
 
 PROB_TEMPERATURE = 0.3  # evaluation probabilities: softmax(logits / 0.3)
 DT = 0.1  # s between steps in every supported benchmark (10 Hz)
-AGENT_KEYS = ("minADE_1", "minFDE_1", "MR_1", "minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6",
+# MR_k: the 2 m (Argoverse) miss rate; MR_interaction_k: the INTERACTION benchmark's
+# heading-frame miss rate (adapt_jax.metrics).
+AGENT_KEYS = ("minADE_1", "minFDE_1", "MR_1", "minADE_6", "minFDE_6", "MR_6",
+              "MR_interaction_1", "MR_interaction_6", "brier_minFDE_6",
               "num_scored_agents", "num_scenes")
 JOINT_KEYS = ("joint_minADE_6", "joint_minFDE_6")
 

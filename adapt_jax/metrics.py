@@ -10,9 +10,20 @@ Per-agent metrics for a top-k budget (Argoverse definitions):
     probabilities over the kept modes;
   * minFDE_k: smallest final-point error among the kept modes (ties: lower mode index);
   * minADE_k: ADE of the mode that attains minFDE_k (not the smallest ADE);
-  * MR_k: minFDE_k > 2.0 m;
+  * MR_k: minFDE_k > 2.0 m (the Argoverse miss: final-point distance of the best kept mode);
   * brier-minFDE_k: minFDE_k + (1 - p)^2, p the renormalized probability of that mode.
 With k >= K every mode is kept (so K=1 predictions work for any k).
+
+MR_interaction_k, the INTERACTION prediction challenge's miss, beside MR_k (which keeps its
+2 m meaning): a mode's final-point error (prediction minus ground truth at the last valid
+step, as for FDE) is split in the ground truth's final heading frame into a longitudinal
+part (along the heading) and a lateral part (perpendicular). The mode misses when
+|lateral| > 1.0 m or |longitudinal| > lon(v), lon(v) = 1 m for final ground-truth speed
+v <= 1.4 m/s, 2 m for v >= 11 m/s and 1 + (v - 1.4) / (11 - 1.4) m in between. The agent
+is missed when every kept mode (the same top-k set as above) misses. The final heading and
+speed are not in the data, so `final_heading_speed` estimates them from the ground-truth
+positions (steps DT_S = 0.1 s apart); an agent with no usable motion gets heading 0 and
+speed 0, i.e. an axis-aligned 1 m x 1 m box (see there).
 
 Validity: ADE averages the valid steps only and FDE is taken at the last valid step; an
 agent with no valid step is not scored. With all steps valid these are the Argoverse
@@ -31,7 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 
 MISS_THRESHOLD_M = 2.0
-AGENT_KEYS = ("minADE", "minFDE", "MR", "brier_minFDE")
+AGENT_KEYS = ("minADE", "minFDE", "MR", "MR_interaction", "brier_minFDE")
+
+# INTERACTION miss (see the module docstring)
+DT_S = 0.1  # s between ground-truth steps (10 Hz)
+INTERACTION_LAT_M = 1.0  # lateral threshold
+INTERACTION_LON_M = (1.0, 2.0)  # longitudinal threshold at low / high speed
+INTERACTION_SPEED_MPS = (1.4, 11.0)  # speeds (m/s) of the low / high longitudinal threshold
+MIN_DISPLACEMENT_M = 1e-3  # below this a displacement gives no heading
 
 
 # --------------------------------------------------------------------------- shared core
@@ -93,6 +111,72 @@ def _topk_keep(xp, prob, k: int):
     return rank < k
 
 
+def _at_step(xp, x, idx):
+    """x (..., T, C), idx (...) int -> (..., C): x at step idx (by masking, so NaN elsewhere
+    in x does not leak)."""
+    T = x.shape[-2]
+    sel = (xp.arange(T) == idx[..., None])[..., None]  # (..., T, 1)
+    return xp.sum(xp.where(sel, x, 0.0), axis=-2)
+
+
+def final_heading_speed(xp, gt, valid, dt: float = DT_S):
+    """Estimated heading (rad) and speed (m/s) of the ground truth at its last valid step.
+
+    gt (..., T, 2), valid (..., T) bool -> heading (...), speed (...); `xp` is numpy or
+    jax.numpy. Steps are `dt` s apart.
+      * Velocity = (p[last] - p[prev]) / (dt * (last - prev)), `last` the last valid step and
+        `prev` the previous valid step before it; heading = atan2(v_y, v_x), speed = |v|.
+      * If there is no `prev` (one valid step) or |p[last] - p[prev]| < 1e-3 m, the same
+        from the first valid step to the last: (p[last] - p[first]) / (dt * (last - first)).
+      * If that is also < 1e-3 m (or there is only one valid step): heading 0, speed 0; the
+        INTERACTION miss box is then the axis-aligned 1 m x 1 m one (lateral = y, longitudinal
+        = x, both thresholds 1 m).
+    Agents with no valid step get heading 0, speed 0 (they are not scored anyway).
+    """
+    T = gt.shape[-2]
+    steps = xp.arange(T)
+    last = (T - 1) - xp.argmax(valid[..., ::-1], axis=-1)
+    first = xp.argmax(valid, axis=-1)
+    before = valid & (steps < last[..., None])
+    has_prev = xp.any(before, axis=-1)
+    prev = (T - 1) - xp.argmax(before[..., ::-1], axis=-1)
+    p_last, p_prev, p_first = (_at_step(xp, gt, i) for i in (last, prev, first))
+
+    d_step, d_span = p_last - p_prev, p_last - p_first  # (..., 2)
+    n_step = xp.sqrt(xp.sum(d_step**2, axis=-1))
+    n_span = xp.sqrt(xp.sum(d_span**2, axis=-1))
+    use_step = has_prev & (n_step >= MIN_DISPLACEMENT_M)
+    use_span = ~use_step & (last > first) & (n_span >= MIN_DISPLACEMENT_M)
+    d = xp.where(use_step[..., None], d_step, xp.where(use_span[..., None], d_span, 0.0))
+    gap = xp.where(use_step, last - prev, xp.where(use_span, last - first, 1))
+    moving = use_step | use_span
+    heading = xp.where(moving, xp.arctan2(d[..., 1], d[..., 0]), 0.0)
+    speed = xp.where(moving, xp.sqrt(xp.sum(d**2, axis=-1)) / (dt * gap), 0.0)
+    return heading, speed
+
+
+def interaction_lon_threshold(xp, speed):
+    """Longitudinal miss threshold (m) of the INTERACTION benchmark for final speed (m/s):
+    1 m up to 1.4 m/s, 2 m from 11 m/s, linear in between."""
+    (v0, v1), (t0, t1) = INTERACTION_SPEED_MPS, INTERACTION_LON_M
+    return xp.clip(t0 + (t1 - t0) * (speed - v0) / (v1 - v0), t0, t1)
+
+
+def _interaction_mode_miss(xp, pred, gt, valid):
+    """pred (..., K, T, 2), gt (..., T, 2), valid (..., T) -> (..., K) bool, True where the
+    mode misses the INTERACTION box at the last valid step (NaN predictions miss)."""
+    T = pred.shape[-2]
+    last = (T - 1) - xp.argmax(valid[..., ::-1], axis=-1)
+    heading, speed = final_heading_speed(xp, gt, valid)
+    err = _at_step(xp, pred, last[..., None]) - _at_step(xp, gt, last)[..., None, :]  # (..., K, 2)
+    c, s = xp.cos(heading)[..., None], xp.sin(heading)[..., None]
+    lon = err[..., 0] * c + err[..., 1] * s
+    lat = -err[..., 0] * s + err[..., 1] * c
+    lon_max = interaction_lon_threshold(xp, speed)[..., None]
+    hit = (xp.abs(lat) <= INTERACTION_LAT_M) & (xp.abs(lon) <= lon_max)
+    return ~hit
+
+
 def _agent_metrics(xp, pred, prob, gt, k, valid, mask, miss_threshold):
     K = pred.shape[-3]
     ade, fde, has_valid = _mode_errors(xp, pred, gt, valid)
@@ -110,11 +194,15 @@ def _agent_metrics(xp, pred, prob, gt, k, valid, mask, miss_threshold):
     )
     brier = min_fde + (1.0 - p_best) ** 2
 
+    # INTERACTION miss: every kept mode misses its box.
+    all_miss = xp.all(xp.where(keep, _interaction_mode_miss(xp, pred, gt, valid), True), axis=-1)
+
     scored = has_valid & mask
     return {
         "minADE": xp.where(scored, min_ade, 0.0),
         "minFDE": xp.where(scored, min_fde, 0.0),
         "MR": scored & (min_fde > miss_threshold),
+        "MR_interaction": scored & all_miss,
         "brier_minFDE": xp.where(scored, brier, 0.0),
         "best_mode": xp.where(scored, best, -1),
         "scored": scored,
@@ -160,9 +248,10 @@ def agent_metrics_np(
 
     pred (..., K, T, 2), prob (..., K) normalized, gt (..., T, 2), valid (..., T) bool
     (default all valid), mask (...) bool (default all True).
-    Returns (...) arrays: minADE, minFDE, brier_minFDE (float64), MR (bool),
-    best_mode (int, -1 where not scored) and scored (bool: mask and at least one valid
-    step). Entries of agents that are not scored are 0 / False.
+    Returns (...) arrays: minADE, minFDE, brier_minFDE (float64), MR (bool, 2 m),
+    MR_interaction (bool, the INTERACTION miss, see the module docstring), best_mode
+    (int, -1 where not scored) and scored (bool: mask and at least one valid step).
+    Entries of agents that are not scored are 0 / False.
     """
     k = _check_k(k)
     _check_agent_shapes(np.shape(pred), np.shape(prob), np.shape(gt), _shape(valid), _shape(mask))
@@ -337,8 +426,9 @@ class Accumulator:
 
     def summary(self) -> dict[str, float]:
         """Means over scored agents, keys f"{metric}_{k}" (metric in minADE, minFDE, MR,
-        brier_minFDE) and num_scored_agents; with joint values also f"joint_minADE_{K}",
-        f"joint_minFDE_{K}" and num_scored_scenes. Means over nothing are NaN."""
+        MR_interaction, brier_minFDE) and num_scored_agents; with joint values also
+        f"joint_minADE_{K}", f"joint_minFDE_{K}" and num_scored_scenes. Means over nothing
+        are NaN."""
         out: dict[str, float] = {}
         for k in self.ks:
             for name in AGENT_KEYS:
@@ -363,9 +453,9 @@ def summarize(
     valid: Optional[np.ndarray] = None,
     miss_threshold: float = MISS_THRESHOLD_M,
 ) -> dict[str, float]:
-    """Averaged per-agent metrics: minADE_k, minFDE_k, MR_k, brier_minFDE_k for k in ks,
-    and num_scored_agents. pred (..., K, T, 2), prob (..., K), gt (..., T, 2),
-    scored_mask (...), valid (..., T)."""
+    """Averaged per-agent metrics: minADE_k, minFDE_k, MR_k, MR_interaction_k,
+    brier_minFDE_k for k in ks, and num_scored_agents. pred (..., K, T, 2), prob (..., K),
+    gt (..., T, 2), scored_mask (...), valid (..., T)."""
     acc = Accumulator(ks, miss_threshold)
     acc.add(pred, prob, gt, scored_mask, valid)
     return acc.summary()

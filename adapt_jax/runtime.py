@@ -42,3 +42,32 @@ def reexec_with_malloc_tuning() -> None:
         os.execve(sys.executable, list(sys.orig_argv), env)
     except OSError:
         return
+
+
+HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def default_host_devices() -> int:
+    """The CPU device count the command line uses unless XLA_FLAGS sets one: 2 on a machine
+    with 2 or more usable cores (one device per core measured fastest for a training step on
+    2 cores, against 1 and 4 devices), else 1."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return 2 if cores >= 2 else 1
+
+
+def set_host_devices() -> None:
+    """Adds `HOST_DEVICE_FLAG`=`default_host_devices()` to XLA_FLAGS before JAX starts,
+    unless XLA_FLAGS already sets it, several processes are configured (JAX_NUM_PROCESSES,
+    or a coordinator address) or JAX_PLATFORMS names no CPU. Entry points only."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if HOST_DEVICE_FLAG in flags or os.environ.get("JAX_NUM_PROCESSES") or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        return
+    platforms = os.environ.get("JAX_PLATFORMS", "")
+    if platforms and "cpu" not in platforms.split(","):
+        return
+    n = default_host_devices()
+    if n > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} {HOST_DEVICE_FLAG}={n}".strip()

@@ -30,6 +30,7 @@ run stopped and resumed ends with the same parameters as one that was never inte
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -59,7 +60,7 @@ from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedSc
 from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, random_scale
 from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
 from adapt_jax.loss import adapt_loss, loss_mask
-from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
+from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep, resolve_cpu_kernels
 from adapt_jax.model.init import torch_like
 
 # Keys that may change between a run and its resume (they do not alter the trajectory of
@@ -435,7 +436,13 @@ def _vectorized(format: str, path, load_options: dict, dc: DataConfig, *, extra_
         ds: Sequence[VectorizedScene] = data_lib.cached(
             format, path, dc.cache_dir, load_options=load_options, vectorize_options=vopts,
             extra_focals=extra_focals, progress=progress)
-        return Subset(ds, range(min(len(ds), max_scenes))) if max_scenes is not None else ds
+        if max_scenes is not None:
+            ds = Subset(ds, range(min(len(ds), max_scenes)))
+        if dc.in_memory:  # read once, in shard order: batches then never wait on a shard
+            bar = tqdm(ds, total=len(ds), desc=f"reading {what}", unit="scene", disable=not progress, leave=False)
+            ds = list(bar)
+            bar.close()
+        return ds
     out: list[VectorizedScene] = []
     failures = 0
     scenes = data_lib.load(format, path, **load_options)
@@ -527,11 +534,17 @@ def make_augment(dc: DataConfig) -> Optional[Callable]:
     return augment
 
 
-def eval_batches(dataset: Sequence[VectorizedScene], batch_size: int, spec: BucketSpec) -> PrefetchIterator:
+def eval_batches(dataset: Sequence[VectorizedScene], batch_size: int, spec: BucketSpec,
+                 narrow: bool = False) -> PrefetchIterator:
     """One pass over `dataset` in order (the last batch padded), no augmentation; yields
-    (batch, scenes)."""
+    (batch, scenes). `narrow`: narrow batches (a model with input_columns="official")."""
     return PrefetchIterator(dataset, batch_size, spec, shuffle=False, epochs=1, prefetch=2,
-                            with_scenes=True)
+                            with_scenes=True, narrow=narrow)
+
+
+def reads_narrow(model_cfg) -> bool:
+    """Whether batches for this model can be narrow (it reads only the official columns)."""
+    return model_cfg.input_columns == "official"
 
 
 # --------------------------------------------------------------------------- logging
@@ -601,6 +614,75 @@ def _check_resume_config(workdir: Path, cfg: Config) -> None:
                           f"resume with the same config or use another --workdir")
 
 
+class LoopClock:
+    """Where the training loop's time goes after its first step: waiting for the next host
+    batch (`next(it)`) or running the step (dispatch, device time, metrics back)."""
+
+    def __init__(self):
+        self.n, self.wait, self.total = 0, 0.0, 0.0
+        self._mark = (0, 0.0, 0.0)  # at the last `window()`
+
+    def add(self, wait_s: float, total_s: float) -> None:
+        self.n, self.wait, self.total = self.n + 1, self.wait + wait_s, self.total + total_s
+
+    def window(self) -> tuple[float, float]:
+        """(steps/s, data-wait fraction) since the last call."""
+        n, w, t = self.n - self._mark[0], self.wait - self._mark[1], self.total - self._mark[2]
+        self._mark = (self.n, self.wait, self.total)
+        return (n / t if t > 0 else float("nan")), (w / t if t > 0 else float("nan"))
+
+    def rate(self) -> float:
+        return self.n / self.total if self.total > 0 else float("nan")
+
+    def step_s(self) -> float:
+        """Mean loop time per step minus its data wait: the step itself."""
+        return (self.total - self.wait) / self.n if self.n else float("nan")
+
+    def wait_fraction(self) -> float:
+        return self.wait / self.total if self.total > 0 else float("nan")
+
+    def state(self) -> list[float]:
+        return [self.n, self.wait, self.total]
+
+    def restore(self, state: Optional[Sequence[float]]) -> None:
+        if state:
+            self.n, self.wait, self.total = int(state[0]), float(state[1]), float(state[2])
+        self._mark = (self.n, self.wait, self.total)
+
+
+def _version(package: str) -> Optional[str]:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def steps_for_epochs(tc: TrainConfig, num_train: int) -> int:
+    """The steps of `tc.num_epochs` passes over `num_train` scenes in batches of `tc.batch_size`."""
+    return max(1, math.ceil(float(tc.num_epochs) * num_train / tc.batch_size))
+
+
+def git_commit() -> Optional[str]:
+    """The commit of the checkout this package runs from (a dirty tree gets "+dirty"), or None."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if head.returncode != 0:
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
 def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[int] = None) -> dict:
     """Trains `cfg` in `workdir` (resuming from its latest checkpoint, if any) and returns
     the final evaluation (the content of workdir/eval.json).
@@ -613,6 +695,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     from adapt_jax import plots
     from adapt_jax.checkpoint import Checkpointer
 
+    t_wall = time.perf_counter()
     maybe_initialize_distributed()
     tc, dc = cfg.train, cfg.data
     workdir = Path(workdir)
@@ -630,25 +713,33 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     if primary:
         save_config(cfg, workdir / "config.json")
 
+    t_data = time.perf_counter()
     train_ds, val_ds = build_datasets(dc, progress=progress)
+    data_s = time.perf_counter() - t_data
+    if tc.num_epochs is not None:
+        tc = dataclasses.replace(tc, num_steps=steps_for_epochs(tc, len(train_ds)))
     spec = bucket_spec(dc)
-    model, tx, step_fn, eval_step, init_fn = compiled_steps(cfg.model, _step_key(tc), mesh)
+    model_cfg, kernels_off = resolve_cpu_kernels(cfg.model)
+    model, tx, step_fn, eval_step, init_fn = compiled_steps(model_cfg, _step_key(tc), mesh)
     state = init_state(model, tx, tc.seed, mesh, init_fn)
     drop_last = len(train_ds) >= tc.batch_size
     balance = step_fn.slot_groups(tc.batch_size)  # scenes evened out over devices and microbatches
+    narrow = reads_narrow(cfg.model)
     it = PrefetchIterator(train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
-                          augment=make_augment(dc), prefetch=dc.prefetch, balance=balance)
+                          augment=make_augment(dc), prefetch=dc.prefetch, balance=balance, narrow=narrow)
     log = JsonlLog(workdir / "log.jsonl", enabled=primary)
     best: Optional[float] = None
     elapsed0 = 0.0
+    clock = LoopClock()
+    prior = dict(wall_s=0.0, data_prep_s=0.0)  # what earlier processes of a resumed run spent
     window: list[dict] = []  # training metrics since the last log record
     step_fn.set_floor(None)  # the packing budgets of this run (restored on resume)
     if not resuming:
         _warm_pack_floor(step_fn, lambda: PrefetchIterator(
             train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
-            augment=make_augment(dc), prefetch=0, balance=balance))
+            augment=make_augment(dc), prefetch=0, balance=balance, narrow=narrow))
     if len(val_ds):
-        _warm_pack_floor(eval_step, lambda: (b for b, _ in eval_batches(val_ds, tc.batch_size, spec)),
+        _warm_pack_floor(eval_step, lambda: (b for b, _ in eval_batches(val_ds, tc.batch_size, spec, narrow)),
                          limit=None)
     if resuming:
         state, meta = ckpt.restore(state)
@@ -656,6 +747,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         step_fn.set_floor(meta.get("pack_floor"))
         best = meta.get("best")
         elapsed0 = float(meta.get("elapsed_s", 0.0))
+        prior = dict(wall_s=float(meta.get("wall_s", 0.0)), data_prep_s=float(meta.get("data_prep_s", 0.0)))
+        clock.restore(meta.get("clock"))
         window = list(meta.get("window", []))
         log.truncate_after(int(state.step))
     else:
@@ -664,7 +757,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     put = batch_putter(mesh)
 
     def run_eval(max_batches: Optional[int], num_examples: int = 0) -> EvalResult:
-        with eval_batches(val_ds, tc.batch_size, spec) as batches:
+        with eval_batches(val_ds, tc.batch_size, spec, narrow) as batches:
             return evaluate(eval_step, {"params": state.params}, batches, multi_agent=tc.multi_agent,
                             put=put, max_batches=max_batches, num_examples=num_examples)
 
@@ -676,7 +769,9 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         return dict(step=step, rng=np.asarray(jax.device_get(state.rng)).tolist(), data=it.state(),
                     pack_floor=step_fn.floor(),
                     val=_clean(last_val), best=best, best_metric=tc.best_metric, window=window,
-                    elapsed_s=elapsed0 + time.perf_counter() - t_start)
+                    elapsed_s=elapsed0 + time.perf_counter() - t_start, clock=clock.state(),
+                    wall_s=prior["wall_s"] + time.perf_counter() - t_wall,
+                    data_prep_s=prior["data_prep_s"] + data_s)
 
     bar = tqdm(total=tc.num_steps, initial=step, unit="step", desc="train", disable=not (progress and primary),
                dynamic_ncols=True)
@@ -706,9 +801,17 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             previous[signum] = signal.SIG_DFL if handler is None else handler
     try:
         while step < tc.num_steps:
+            t0 = time.perf_counter()
             host_batch = next(it)
+            t1 = time.perf_counter()
             state, m = step_fn(state, put(host_batch), pack=step_fn.pack_for(host_batch))
             m = jax.device_get(m)
+            t2 = time.perf_counter()
+            if step == start_step:  # the first step of a process compiles
+                if progress and primary:
+                    bar.write(f"first step (with compilation) took {t2 - t0:.0f} s")
+            else:
+                clock.add(t1 - t0, t2 - t0)
             if not bool(m["finite"]):
                 what = "loss" if not math.isfinite(float(m["loss"])) else "gradient norm"
                 ckpt.wait()
@@ -721,10 +824,10 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             if step % tc.log_every == 0 or step == tc.num_steps:
                 mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
                 mean["lr"] = window[-1]["lr"]
-                rate = (step - start_step) / max(time.perf_counter() - t_start, 1e-9)
+                rate, wait = clock.window()
                 log.write(dict(kind="train", step=step, time_s=elapsed0 + time.perf_counter() - t_start,
-                               steps_per_s=rate, **mean))
-                bar.set_postfix(loss=f"{mean['loss']:.3f}", lr=f"{mean['lr']:.1e}")
+                               steps_per_s=rate, data_wait_fraction=wait, **mean))
+                bar.set_postfix(loss=f"{mean['loss']:.3f}", lr=f"{mean['lr']:.1e}", data_wait=f"{wait:.0%}")
                 window = []
             over_budget = (tc.time_budget_s is not None
                            and elapsed0 + time.perf_counter() - t_start >= tc.time_budget_s)
@@ -767,6 +870,16 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             candidate = dict(capped.metrics, val_loss=capped.loss)
         best = _maybe_save_best(ckpt, state, candidate, best, tc, step, meta)
         summary = _clean(res.to_json())
+        summary["runtime"] = dict(
+            cpu_kernels=bool(model_cfg.cpu_kernels), cpu_kernels_off_reason=kernels_off,
+            devices=int(mesh.devices.size), device_kind=jax.devices()[0].device_kind,
+            microbatches=tc.batch_size // (tc.microbatch_size or tc.batch_size), batch_size=tc.batch_size,
+            num_steps=tc.num_steps, train_scenes=len(train_ds), val_scenes=len(val_ds),
+            steps_per_s=clock.rate(), step_s=clock.step_s(), data_wait_fraction=clock.wait_fraction(),
+            data_prep_s=data_s + float(prior.get("data_prep_s", 0.0)),
+            wall_s=float(prior.get("wall_s", 0.0)) + time.perf_counter() - t_wall,
+            processes=jax.process_count(), jax=jax.__version__, flax=_version("flax"),
+            commit=git_commit(), resumed=resuming)
         if primary:
             jsonio.write_json(workdir / "eval.json", summary)
             plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)

@@ -271,8 +271,9 @@ def test_cache_round_trip(tmp_path):
                                                  "shard-00002.npz"]  # no temporary left over
     for a, b in zip(vs, cache):
         assert_same_scene(a, b)
-    assert_same_scene(cache[4], vs[4])
-    assert_same_scene(cache[-1], vs[-1])
+    assert cache[4].narrow  # stored without the zero columns, read back narrow
+    assert_same_scene(cache[4].widened(), vs[4])
+    assert_same_scene(cache[-1].widened(), vs[-1])
     with pytest.raises(IndexError):
         cache[7]
     # usable as a PrefetchIterator dataset
@@ -308,7 +309,7 @@ def test_cached_parses_sources_once(tmp_path, monkeypatch):
     c2 = cached("synthetic", src, tmp_path / "cache", **kw)  # a second epoch/run: no parsing
     assert len(calls) == 1 and c2.root == c1.root
     for s, v in zip(scenes, c2):
-        assert_same_scene(vectorize(s, max_lane_distance=30.0), v)
+        assert_same_scene(vectorize(s, max_lane_distance=30.0), v.widened())
     # other options or a changed source get another key
     with pytest.warns(UserWarning):
         c3 = cached("synthetic", src, tmp_path / "cache", **dict(kw, vectorize_options={}))

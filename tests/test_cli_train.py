@@ -61,6 +61,7 @@ def test_train_writes_checkpoints_eval_and_plots(trained, capsys):
     ev = json.loads((wd / "eval.json").read_text())
     keys = set(eval_keys(multi_agent=True))
     assert keys == {"minADE_1", "minFDE_1", "MR_1", "minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6",
+                    "MR_interaction_1", "MR_interaction_6",
                     "num_scored_agents", "num_scenes", "joint_minADE_6", "joint_minFDE_6"}
     assert set(ev) == keys | {"constant_velocity"} and set(ev["constant_velocity"]) == keys
     assert ev["num_scenes"] == 4 and ev["num_scored_agents"] > 0

@@ -76,6 +76,9 @@ def test_hand_example_summary():
     expected = {
         "minADE_1": 3.0, "minFDE_1": 3.0, "MR_1": 0.5, "brier_minFDE_1": 3.0,
         "minADE_6": 1.875, "minFDE_6": 1.5, "MR_6": 0.5, "brier_minFDE_6": 2.0,
+        # INTERACTION miss: agent 0 (10 m/s along x) has m0 at lateral 1.0 (not > 1 m, a
+        # hit) for k=1 and k=6; agent 1 (static: 1 m box) misses with every mode.
+        "MR_interaction_1": 0.5, "MR_interaction_6": 0.5,
     }
     assert set(s) == set(expected) | {"num_scored_agents"}
     for key, want in expected.items():

@@ -54,6 +54,15 @@ def test_two_processes_train_like_one_process_with_two_devices_and_stop_together
 
     for step in (6, 8):
         assert_same_params(params_at(wd, step), params_at(ref_dir, step))
-    assert json.loads((wd / "eval.json").read_text()) == json.loads((ref_dir / "eval.json").read_text())
+    # the same metrics; only the runtime block (wall time, processes, resumes) may differ
+    assert metrics_of(wd) == metrics_of(ref_dir)
     assert train_log(wd) == train_log(ref_dir)
 
+
+def metrics_of(workdir):
+    """eval.json of `workdir` without its runtime block."""
+    out = json.loads((workdir / "eval.json").read_text())
+    assert set(out["runtime"]) >= {"cpu_kernels", "devices", "microbatches", "steps_per_s", "data_wait_fraction",
+                                   "wall_s", "jax", "commit"}
+    out.pop("runtime")
+    return out

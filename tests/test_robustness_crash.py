@@ -100,7 +100,8 @@ def test_sigkill_in_a_step_and_in_a_checkpoint_write_then_sigterm_and_sigint_res
     # ... and ended where the uninterrupted run did
     for step in (6, 8):
         assert_same_params(params_at(wd, step), params_at(ref_dir, step))
-    assert json.loads((wd / "eval.json").read_text()) == json.loads((ref_dir / "eval.json").read_text())
+    # the same metrics; only the runtime block (wall time, processes, resumes) may differ
+    assert metrics_of(wd) == metrics_of(ref_dir)
     assert train_log(wd) == train_log(ref_dir)
 
 
@@ -116,3 +117,12 @@ def test_disk_full_while_checkpointing_ends_a_real_run_with_one_line(runner):
     assert disk_steps(wd) == [3] and temporary_folders(wd) == []
     variables, _ = restore_for_inference(wd, which="latest")
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables))
+
+
+def metrics_of(workdir):
+    """eval.json of `workdir` without its runtime block."""
+    out = json.loads((workdir / "eval.json").read_text())
+    assert set(out["runtime"]) >= {"cpu_kernels", "devices", "microbatches", "steps_per_s", "data_wait_fraction",
+                                   "wall_s", "jax", "commit"}
+    out.pop("runtime")
+    return out

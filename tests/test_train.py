@@ -260,6 +260,7 @@ def _log_records(workdir: Path):
     for r in recs:  # wall-clock fields differ between runs
         r.pop("time_s", None)
         r.pop("steps_per_s", None)
+        r.pop("data_wait_fraction", None)
     return recs
 
 

@@ -236,4 +236,5 @@ def train_log(workdir: Path) -> list[dict]:
     for r in recs:  # wall-clock fields differ between runs
         r.pop("time_s", None)
         r.pop("steps_per_s", None)
+        r.pop("data_wait_fraction", None)
     return recs

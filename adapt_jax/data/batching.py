@@ -15,7 +15,8 @@ from typing import Callable, Iterable, Iterator, Optional, Sequence, Union
 
 import numpy as np
 
-from adapt_jax.batch import META_WIDTH, VECTOR_WIDTH, Batch
+from adapt_jax.batch import (META_WIDTH, NARROW_WIDTHS, OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS,
+                             VECTOR_WIDTH, Batch)
 from adapt_jax.data.scene import DataError
 from adapt_jax.data.vectorize import VectorizedScene
 
@@ -108,11 +109,14 @@ def batch_shape(scenes: Sequence[VectorizedScene], spec: Optional[BucketSpec]) -
 
 
 def collate(
-    scenes: Sequence[VectorizedScene], spec: Optional[BucketSpec] = None, batch_size: Optional[int] = None
+    scenes: Sequence[VectorizedScene], spec: Optional[BucketSpec] = None, batch_size: Optional[int] = None,
+    narrow: bool = False,
 ) -> Batch:
     """Pads `scenes` into one numpy `Batch` of the smallest bucket holding all of them
     (`spec=None`: the batch maximum). `batch_size` pads the batch axis with empty scenes
-    (all masks False) so that B is fixed. Padding is 0 with the mask False."""
+    (all masks False) so that B is fixed. Padding is 0 with the mask False. `narrow`: a
+    narrow batch (the official columns only, `Batch.narrow`); scenes may be narrow or wide
+    either way (a wide scene's other columns must then be 0)."""
     if not scenes:
         raise ValueError("collate needs at least one scene")
     B = len(scenes) if batch_size is None else int(batch_size)
@@ -121,10 +125,12 @@ def collate(
     s = batch_shape(scenes, spec)
     A, Va, L, Vl, T = (s[d] for d in DIMS)
     f32, b = np.float32, np.bool_
+    (a0, a1), (l0, l1) = OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+    Fa, Fl = NARROW_WIDTHS if narrow else (VECTOR_WIDTH, VECTOR_WIDTH)
     out = dict(
-        agent_vectors=np.zeros((B, A, Va, VECTOR_WIDTH), f32),
+        agent_vectors=np.zeros((B, A, Va, Fa), f32),
         agent_vector_mask=np.zeros((B, A, Va), b),
-        lane_vectors=np.zeros((B, L, Vl, VECTOR_WIDTH), f32),
+        lane_vectors=np.zeros((B, L, Vl, Fl), f32),
         lane_vector_mask=np.zeros((B, L, Vl), b),
         agent_mask=np.zeros((B, A), b),
         lane_mask=np.zeros((B, L), b),
@@ -136,9 +142,16 @@ def collate(
     for i, vs in enumerate(scenes):
         z = scene_sizes(vs)
         a, va, l, vl, t = (z[d] for d in DIMS)
-        out["agent_vectors"][i, :a, :va] = vs.agent_vectors
+        if vs.narrow == narrow:
+            out["agent_vectors"][i, :a, :va] = vs.agent_vectors
+            out["lane_vectors"][i, :l, :vl] = vs.lane_vectors
+        elif narrow:  # a wide scene into a narrow batch: its official columns
+            out["agent_vectors"][i, :a, :va] = vs.agent_vectors[..., a0:a1]
+            out["lane_vectors"][i, :l, :vl] = vs.lane_vectors[..., l0:l1]
+        else:  # a narrow scene into a wide batch
+            out["agent_vectors"][i, :a, :va, a0:a1] = vs.agent_vectors
+            out["lane_vectors"][i, :l, :vl, l0:l1] = vs.lane_vectors
         out["agent_vector_mask"][i, :a, :va] = vs.agent_vector_mask
-        out["lane_vectors"][i, :l, :vl] = vs.lane_vectors
         out["lane_vector_mask"][i, :l, :vl] = vs.lane_vector_mask
         out["agent_mask"][i, :a] = vs.agent_vector_mask.any(axis=1)
         out["lane_mask"][i, :l] = vs.lane_vector_mask.any(axis=1)
@@ -298,6 +311,7 @@ class PrefetchIterator:
     `restore(state)` the next batch equals the one that would have come next.
     `epochs=None` runs forever. `balance` ((batch_size,) slot groups, e.g.
     `PackedStep.slot_groups`): each full batch's scenes are placed by `balance_order`.
+    `narrow`: narrow batches (`collate(..., narrow=True)`).
     Use as a context manager or call `close()`.
     """
 
@@ -315,8 +329,10 @@ class PrefetchIterator:
         epochs: Optional[int] = None,
         with_scenes: bool = False,
         balance: Optional[np.ndarray] = None,
+        narrow: bool = False,
     ):
         self.dataset = dataset
+        self.narrow = narrow
         self.batch_size = int(batch_size)
         self.spec = spec
         self.seed = int(seed)
@@ -364,7 +380,7 @@ class PrefetchIterator:
         if self.balance is not None and len(scenes) == self.batch_size:
             perm = balance_order(np.stack([scene_counts(vs) for vs in scenes]), self.balance)
             scenes = [scenes[i] for i in perm]
-        batch = collate(scenes, self.spec, self.batch_size)
+        batch = collate(scenes, self.spec, self.batch_size, narrow=self.narrow)
         return (batch, scenes) if self.with_scenes else batch
 
     @staticmethod

@@ -3,7 +3,8 @@
 Layout of one cache (a folder `<cache_dir>/<key>/`):
   shard-00000.npz ...  `np.savez_compressed`, up to `shard_size` scenes each; scene j of a
                        shard is stored as members "<j>.<field>" so one scene can be read
-                       without decompressing the others
+                       without decompressing the others; vectors whose columns outside
+                       the official ones are all 0 are stored narrow (`VectorizedScene.narrowed`)
   manifest.json        written last; a folder without it is an unfinished build
 Every file is written to a temporary name and moved into place with `os.replace`, so a
 killed build never leaves a truncated shard under a final name.
@@ -30,7 +31,7 @@ from tqdm.auto import tqdm
 from adapt_jax.data.scene import DataError
 from adapt_jax.data.vectorize import VectorizedScene
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: vectors stored narrow (official columns) where the others are 0
 MANIFEST = "manifest.json"
 PathLike = Union[str, os.PathLike]
 
@@ -38,6 +39,8 @@ _FIELDS = [f.name for f in dataclasses.fields(VectorizedScene)]
 
 
 def _scene_arrays(vs: VectorizedScene, j: int) -> dict[str, np.ndarray]:
+    if vs.can_narrow():  # the zero columns are not stored (a scene reads back narrow)
+        vs = vs.narrowed()
     return {f"{j}.{name}": np.asarray(getattr(vs, name)) for name in _FIELDS}
 
 

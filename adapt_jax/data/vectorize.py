@@ -24,7 +24,7 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree  # scipy comes with jax
 
-from adapt_jax.batch import VECTOR_WIDTH
+from adapt_jax.batch import NARROW_WIDTHS, OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS, VECTOR_WIDTH
 from adapt_jax.data.scene import MAX_LANE_POINTS, DataError, Scene
 
 LANE_VECTORS = MAX_LANE_POINTS - 1  # Vl: vector slots per lane segment
@@ -45,9 +45,9 @@ class VectorizedScene:
     """One scene in the official vector layout, unpadded (numpy)."""
 
     scenario_id: str
-    agent_vectors: np.ndarray  # (A', Va, 128) float32
+    agent_vectors: np.ndarray  # (A', Va, 128) float32, or (A', Va, 10) when `narrow`
     agent_vector_mask: np.ndarray  # (A', Va) bool
-    lane_vectors: np.ndarray  # (L, Vl, 128) float32
+    lane_vectors: np.ndarray  # (L, Vl, 128) float32, or (L, Vl, 18) when `narrow`
     lane_vector_mask: np.ndarray  # (L, Vl) bool
     meta: np.ndarray  # (A', 5) float32: heading, x, y, pre_x, pre_y of the last vector
     targets: np.ndarray  # (A', T_f, 2) float32, in the frame; 0 where not valid
@@ -77,6 +77,39 @@ class VectorizedScene:
     def to_world(self, points: np.ndarray) -> np.ndarray:
         """Frame coordinates (..., 2) -> world coordinates (float64)."""
         return to_world(points, self.origin, self.rotation)
+
+    @property
+    def narrow(self) -> bool:
+        """Whether the vectors carry only the official columns (agents 10, lanes 18)."""
+        return (self.agent_vectors.shape[-1], self.lane_vectors.shape[-1]) == NARROW_WIDTHS
+
+    def can_narrow(self) -> bool:
+        """Whether every column outside the official ones is 0 (as `vectorize` writes them)."""
+        if self.narrow:
+            return True
+        (a0, a1), (l0, l1) = OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+        a, lane = self.agent_vectors, self.lane_vectors
+        return not (a[..., :a0].any() or a[..., a1:].any() or lane[..., :l0].any() or lane[..., l1:].any())
+
+    def narrowed(self) -> "VectorizedScene":
+        """This scene with only the official vector columns (an eighth of the bytes; the same
+        scene for a model with input_columns="official"). Itself if already narrow."""
+        if self.narrow:
+            return self
+        (a0, a1), (l0, l1) = OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+        return dataclasses.replace(self, agent_vectors=np.ascontiguousarray(self.agent_vectors[..., a0:a1]),
+                                   lane_vectors=np.ascontiguousarray(self.lane_vectors[..., l0:l1]))
+
+    def widened(self) -> "VectorizedScene":
+        """This scene with 128-wide vectors (the other columns 0). Itself if already wide."""
+        if not self.narrow:
+            return self
+        (a0, a1), (l0, l1) = OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
+        agent = np.zeros((*self.agent_vectors.shape[:-1], VECTOR_WIDTH), np.float32)
+        agent[..., a0:a1] = self.agent_vectors
+        lane = np.zeros((*self.lane_vectors.shape[:-1], VECTOR_WIDTH), np.float32)
+        lane[..., l0:l1] = self.lane_vectors
+        return dataclasses.replace(self, agent_vectors=agent, lane_vectors=lane)
 
 
 def _rotation_matrix(a: float) -> np.ndarray:

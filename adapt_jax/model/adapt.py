@@ -43,8 +43,10 @@ class ModelConfig:
     subgraphs: str = "dual"  # | "shared": one polyline encoder for agents and lanes
     init: str = "torch"  # U(±1/sqrt(fan_in)) weights and biases as the official model | "flax" (lecun_normal, 0)
     # LayerNorms, attention cores and dense layers' weight gradients in C++ (adapt_jax.kernels):
-    # the same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++
-    cpu_kernels: bool = False
+    # the same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++.
+    # None ("auto"): on where they can run (`resolve_cpu_kernels`; the module itself reads
+    # None as off)
+    cpu_kernels: Optional[bool] = False
     # "official": the subgraphs' first layer reads only the columns the official vector layout
     # fills (batch.OFFICIAL_*_COLUMNS; agents 10 of 128, lanes 18), the same function when
     # the others are 0, as every loader here writes them. "all": every column (any vectors).
@@ -150,6 +152,31 @@ class PackedStep:
         return self.fn(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)
 
 
+def resolve_cpu_kernels(cfg: ModelConfig, *, say: bool = True) -> tuple[ModelConfig, Optional[str]]:
+    """`cfg` with `cpu_kernels` decided: None (auto) becomes True where the kernels can run
+    (a CPU backend, heads of 16 features, an x86-64 AVX-512 CPU and a compiler that builds
+    them), else False; True stays True only where they can run. Returns (config, the reason
+    they are off or None). `say`: one warning line when the machine rules them out."""
+    if cfg.cpu_kernels is False:
+        return cfg, "off in the config (model.cpu_kernels=false)"
+    auto = cfg.cpu_kernels is None
+    reason: Optional[str] = None
+    if cfg.hidden // cfg.num_heads != 16 or cfg.hidden % cfg.num_heads:
+        reason = f"they need heads of 16 features (hidden {cfg.hidden} / {cfg.num_heads} heads)"
+        if not auto:
+            cfg.validate()  # raises: an explicit request that cannot be met
+    elif jax.default_backend() != "cpu":
+        reason = f"they run on the CPU only (the backend is {jax.default_backend()})"
+    else:
+        from adapt_jax import kernels
+
+        reason = kernels.status()
+    if reason is not None and say and not reason.startswith("they need heads"):
+        setting = "auto" if auto else "true"
+        warnings.warn(f"model.cpu_kernels={setting}: off, {reason}", stacklevel=2)
+    return dataclasses.replace(cfg, cpu_kernels=reason is None), reason
+
+
 def kernels_usable() -> bool:
     """Whether `adapt_jax.kernels` can run here; if not, a warning says why (the model then
     computes the same function in XLA)."""
@@ -166,7 +193,7 @@ class ADAPT(nn.Module):
 
     def setup(self):
         c = self.config.validate()
-        cpp = c.cpu_kernels and kernels_usable()
+        cpp = bool(c.cpu_kernels) and kernels_usable()
         self.lane_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth, cpp)
         if c.subgraphs == "dual":
             self.agent_subgraph = PolylineSubgraph(c.hidden, c.subgraph_depth, cpp)
