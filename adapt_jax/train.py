@@ -696,6 +696,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     from adapt_jax.checkpoint import Checkpointer
 
     t_wall = time.perf_counter()
+    commit = git_commit()  # of the code that runs (read now: the checkout may change during the run)
     maybe_initialize_distributed()
     tc, dc = cfg.train, cfg.data
     workdir = Path(workdir)
@@ -836,7 +837,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
                 res = run_eval(tc.eval_batches)
                 last_val = dict(res.metrics, val_loss=res.loss, cv_minADE_6=res.constant_velocity["minADE_6"],
                                 cv_minFDE_6=res.constant_velocity["minFDE_6"])
-                log.write(dict(kind="val", step=step, **_clean(last_val)))
+                log.write(dict(kind="val", step=step, time_s=elapsed0 + time.perf_counter() - t_start,
+                               **_clean(last_val)))
                 best = _maybe_save_best(ckpt, state, last_val, best, tc, step, meta)
             if step % tc.checkpoint_every == 0 or step == tc.num_steps or over_budget:
                 ckpt.save(state, meta())
@@ -862,7 +864,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         res = run_eval(None, num_examples=tc.num_plots)
         last_val = dict(res.metrics, val_loss=res.loss, cv_minADE_6=res.constant_velocity["minADE_6"],
                         cv_minFDE_6=res.constant_velocity["minFDE_6"])
-        log.write(dict(kind="val", step=step, final=True, **_clean(last_val)))
+        log.write(dict(kind="val", step=step, final=True, time_s=elapsed0 + time.perf_counter() - t_start,
+                       **_clean(last_val)))
         candidate = last_val
         if tc.eval_batches is not None and best is not None:
             # the best so far was scored on the first eval_batches batches: compare on those
@@ -879,7 +882,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             data_prep_s=data_s + float(prior.get("data_prep_s", 0.0)),
             wall_s=float(prior.get("wall_s", 0.0)) + time.perf_counter() - t_wall,
             processes=jax.process_count(), jax=jax.__version__, flax=_version("flax"),
-            commit=git_commit(), resumed=resuming)
+            commit=commit, resumed=resuming)
         if primary:
             jsonio.write_json(workdir / "eval.json", summary)
             plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
