@@ -467,7 +467,8 @@ def register(sub) -> None:
     p.add_argument("--scene", type=int, help="validation scene index (default: the one with the most "
                                              "scored agents among the first --max-scenes)")
     p.add_argument("--agent", type=int, default=0, help="agent slot whose attention is drawn (default 0)")
-    p.add_argument("--which", choices=("best", "latest"), default="best")
+    p.add_argument("--which", choices=("best", "latest"), default="best",
+                   help="the best checkpoint by validation or the latest (default: best)")
     p.add_argument("--max-scenes", type=int, default=64, help="validation scenes read (default 64)")
     p.add_argument("--blocks", default=",".join(BLOCKS), help="attention blocks, comma-separated")
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

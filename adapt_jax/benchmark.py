@@ -230,13 +230,13 @@ def measure_interleaved(calls: dict[str, Callable[[], Any]], repeats: int, warm:
 
     Before each timed call, untimed calls of the same one: `warm` of them, and more until
     they have run for `warm_s` seconds, so that each system is timed in its steady state,
-    as in a training loop, not in the wake of the one before it. This machine runs the
-    first work after a pause, or after a stretch with one core idle (another system's
+    as in a training loop, not in the wake of the one before it. A CPU can run the first
+    work after a pause, or after a stretch with one core idle (another system's
     single-threaded phases), up to 50 % slower for a few hundred ms (a numpy matmul loop
     too), and torch's OpenMP threads keep spinning after its call: one-scene JAX predictions
     after an official one took 5.97 ms after one untimed call of their own, 4.96 ms after
     three and 4.63 ms after five, against 4.57 ms right after one another (medians of 40;
-    benchmark/NOTES.md, ninth stop)."""
+    docs/performance.md)."""
     times: dict[str, list[float]] = {n: [] for n in calls}
     names = list(calls)
     for r in range(max(1, repeats)):
@@ -488,7 +488,7 @@ class JaxSystem:
         """Scene dicts as a timed prediction collates them: a narrow batch (only the official
         columns, the ones the model reads; `Batch.narrowed`), an eighth of the 128-wide
         vectors' bytes to write and hand over: one scene 151 -> 89 us to collate, 69 -> 35 us
-        to take in (benchmark/NOTES.md, tenth stop)."""
+        to take in."""
         from adapt_jax.interop import official
 
         return official.collate(scenes, pad_to=pad, narrow=True)
@@ -496,8 +496,8 @@ class JaxSystem:
     def feed(self, batch: Batch) -> Batch:
         """`batch` as a timed prediction hands it to the compiled forward. On one device the
         numpy batch itself: the compiled call takes its leaves in, 1.3-1.4 ms faster for
-        a one-scene batch than `jax.device_put` of the pytree (benchmark/NOTES.md, ninth
-        stop). Sharded batches: `put` (the compiled call was no faster there)."""
+        a one-scene batch than `jax.device_put` of the pytree. Sharded batches: `put` (the
+        compiled call was no faster there)."""
         return batch if self._sharding(self.layout(batch.shape["B"])[0])[1] is None else self.put(batch)
 
     def compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
@@ -574,7 +574,7 @@ class JaxSystem:
         its compile info). On one device the weights are compiled into the program as
         constants (a predictor of fixed weights, like the torch modules holding theirs), so
         that a call hands XLA the batch's 10 arrays instead of 284: one-scene predictions
-        took 5.22 instead of 5.43 ms, with the same outputs (benchmark/NOTES.md, ninth stop)."""
+        took 5.22 instead of 5.43 ms, with the same outputs."""
         B = batch.shape["B"]
         pack = self.pack_for([batch])
         key = (tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch)), pack)
@@ -756,13 +756,13 @@ class Plan:
     agents: tuple[int, int] = (8, 40)
     lanes: tuple[int, int] = (80, 200)
     distinct_batches: int = 2  # train steps cycle over this many different batches
-    train_repeats: int = 4  # 5 before the ninth stop: the run then took 302-337 s in slow stretches
-    small_train_repeats: int = 5  # for batches of 16 or fewer (7 before the sixth stop)
+    train_repeats: int = 4  # with 5 a full run took 302-337 s when the official step was slow
+    small_train_repeats: int = 5  # for batches of 16 or fewer
     train_warmup: int = 1
     round_warmup: int = 1  # untimed calls before each timed one in a round (measure_interleaved)
     round_warmup_s: float = 0.025  # and more of them until they have run this long
     predict_repeats: int = 3
-    latency_repeats: int = 31  # one-scene rounds are short: many of them (15 before the ninth stop)
+    latency_repeats: int = 31  # one-scene rounds are short: many of them (medians of 15 moved 10-20 %)
     scaling_repeats: int = 7
     interaction_cases: int = 16
     interaction_batch: int = 16
@@ -1322,7 +1322,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     torch_preloaded = "torch" in sys.modules
     if use_torch and not torch_preloaded and args.omp_wait_policy:
         # Read once, when torch's OpenMP starts. Torch's default (spin, then sleep) is its
-        # fastest on an idle machine; PASSIVE only on cores shared with other jobs (NOTES.md).
+        # fastest on an idle CPU; PASSIVE only on cores shared with other jobs (docs/performance.md).
         os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy
     xla_flags = os.environ.get("XLA_FLAGS")
     if args.cpu_devices > 1 and "xla_force_host_platform_device_count" not in (xla_flags or ""):

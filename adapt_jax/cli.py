@@ -2,7 +2,7 @@
 
     adapt-jax train [--config FILE] [--set key=value ...] [--workdir DIR]
     adapt-jax eval --checkpoint DIR [--data FORMAT:PATH | --format F --input PATH] [--out FILE]
-    adapt-jax predict --checkpoint DIR --format F --input PATH --out preds.npz [--plot DIR]
+    adapt-jax predict --checkpoint DIR [--data FORMAT:PATH | --format F --input PATH] --out preds.npz [--plot DIR]
     adapt-jax experiments [--budget smoke|full] [--experiment head,components,noise] [--out DIR]
     adapt-jax analyze --checkpoint DIR [--compare DIR] [--out DIR]
 
@@ -36,7 +36,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _interop():
     try:
-        from adapt_jax.interop import cli_commands  # written by the interop owner
+        from adapt_jax.interop import cli_commands
     except ImportError:
         return None
     return cli_commands
@@ -48,7 +48,13 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from adapt_jax.data import FORMATS
+
+    formats = ", ".join(sorted(FORMATS))
     parser = _Parser(prog=PROG, description="ADAPT trajectory prediction in JAX: train, evaluate, predict.")
+    parser.add_argument("--version", action=_VersionAction,
+                        help="print the versions of adapt-jax, jax and flax, the devices and whether the "
+                             "C++ kernels can run here, then exit")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
@@ -60,32 +66,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.batch_size=32 (repeatable)")
     p.add_argument("--workdir", help="run folder (default: runs/<config name>)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--fresh", action="store_true",
+                   help="start over: remove the workdir's checkpoints, logs and results first (else a run "
+                        "resumes, and a finished run is left as it is)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved config (after --set) as JSON and exit; the keys are the ones "
+                        "--set takes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or status lines")
     _add_common(p)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint (metrics table on stdout, JSON with --out)")
     p.add_argument("--checkpoint", required=True, help="training or converted workdir (or a step folder)")
-    p.add_argument("--which", choices=("best", "latest"), default="best")
-    p.add_argument("--data", help="FORMAT:PATH to evaluate on (default: the run's validation data)")
-    p.add_argument("--format", help="data format (with --input)")
-    p.add_argument("--input", help="data file or folder (with --format)")
+    p.add_argument("--which", choices=("best", "latest"), default="best",
+                   help="the best checkpoint by validation (train.best_metric) or the latest (default: best)")
+    _add_data_options(p, formats, "evaluate on (default: the run's validation data)")
     p.add_argument("--max-scenes", type=int, help="evaluate at most this many scenes")
-    p.add_argument("--batch-size", type=int, help="default: the run's train.batch_size")
+    p.add_argument("--batch-size", type=int, help="scenes per batch (default: the run's train.batch_size)")
     p.add_argument("--out", help="write the metrics as JSON here")
     _add_common(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("predict", help="predict trajectories (world coordinates) into an .npz")
     p.add_argument("--checkpoint", required=True, help="training or converted workdir (or a step folder)")
-    p.add_argument("--which", choices=("best", "latest"), default="best")
-    p.add_argument("--format", help="data format of --input")
-    p.add_argument("--input", help="data file or folder")
+    p.add_argument("--which", choices=("best", "latest"), default="best",
+                   help="the best checkpoint by validation (train.best_metric) or the latest (default: best)")
+    _add_data_options(p, formats, "predict")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--plot", metavar="DIR", help="also write one PNG per scene (first --max-plots) here")
-    p.add_argument("--max-plots", type=int, default=20)
+    p.add_argument("--max-plots", type=int, default=20, help="scenes plotted with --plot (default: 20)")
     p.add_argument("--max-scenes", type=int, help="predict at most this many scenes")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=16, help="scenes per batch (default: 16)")
     p.add_argument("--official-ex-list", metavar="FILE",
                    help="predict an official preprocessed ex_list instead (interop)")
     _add_common(p)
@@ -93,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("benchmark", add_help=False,
                        help="speed benchmark: JAX vs the torch reference (and the official code); "
-                            "see `adapt-jax benchmark --help`")
+                            "its options: `adapt-jax benchmark --help`")
     p.set_defaults(func=lambda args: _benchmark([]))
 
     interop = _interop()
@@ -106,20 +117,66 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_data_options(p: argparse.ArgumentParser, formats: str, what: str) -> None:
+    """The same data options for eval and predict: --data FORMAT:PATH, or --format and --input."""
+    p.add_argument("--data", metavar="FORMAT:PATH", help=f"data to {what}, e.g. interaction:FILE.csv "
+                                                         f"(formats: {formats})")
+    p.add_argument("--format", help=f"data format of --input, one of: {formats}")
+    p.add_argument("--input", help="data file or folder (with --format)")
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_report())
+        parser.exit(0)
+
+
+def version_report() -> str:
+    """adapt-jax, jax and flax versions, the devices, and whether the C++ kernels run here."""
+    import importlib.metadata
+
+    import jax
+
+    def version(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    from adapt_jax.model.adapt import ModelConfig, resolve_cpu_kernels
+
+    _, reason = resolve_cpu_kernels(ModelConfig(cpu_kernels=None), say=False)
+    devices = jax.devices()
+    kinds = sorted({d.device_kind for d in devices})
+    return "\n".join([
+        f"adapt-jax {version('adapt-jax')}",
+        f"jax {jax.__version__} (jaxlib {version('jaxlib')}), flax {version('flax')}",
+        f"devices: {len(devices)} x {', '.join(kinds)} ({jax.default_backend()})",
+        "C++ kernels: available" if reason is None else f"C++ kernels: not available: {reason}",
+    ])
+
+
 # --------------------------------------------------------------------------- helpers
 
 
 class CLIError(Exception):
-    """A one-line user error."""
+    """A one-line user error (exit status 1)."""
+
+
+class UsageError(CLIError):
+    """A command line that cannot be run as given (exit status 2, like argparse's errors)."""
 
 
 def _check_format(fmt: Optional[str], option: str = "--format") -> str:
     from adapt_jax.data import FORMATS
 
     if not fmt:
-        raise CLIError(f"{option} is required")
+        raise UsageError(f"{option} is required")
     if fmt not in FORMATS:
-        raise CLIError(f"unknown data format {fmt!r}; valid formats: {', '.join(sorted(FORMATS))}")
+        raise UsageError(f"unknown data format {fmt!r}; valid formats: {', '.join(sorted(FORMATS))}")
     return fmt
 
 
@@ -127,7 +184,7 @@ def _check_input(path: Optional[str], fmt: str, option: str = "--input") -> Opti
     if fmt == "synthetic":
         return path
     if not path:
-        raise CLIError(f"{option} is required")
+        raise UsageError(f"{option} is required")
     if not Path(path).exists():
         raise CLIError(f"{path}: no such file or folder")
     return path
@@ -137,7 +194,7 @@ def _data_source(args) -> Optional[tuple[str, Optional[str]]]:
     """(format, path) from --data FORMAT:PATH or --format/--input; None when neither."""
     if args.data:
         if args.format or args.input:
-            raise CLIError("give either --data FORMAT:PATH or --format/--input, not both")
+            raise UsageError("give either --data FORMAT:PATH or --format/--input, not both")
         fmt, _, path = args.data.partition(":")
         fmt = _check_format(fmt, "the FORMAT of --data FORMAT:PATH")
         return fmt, _check_input(path or None, fmt, "the PATH of --data FORMAT:PATH")
@@ -173,8 +230,13 @@ def cmd_train(args) -> int:
         raise
     except Exception as e:  # e.g. a typo in the file's config(): name the file
         raise CLIError(f"{cfg_path}: config() failed: {type(e).__name__}: {e}") from e
+    if args.print_config:
+        from adapt_jax.config import config_to_dict
+
+        print(json.dumps(config_to_dict(cfg), indent=2))
+        return 0
     workdir = Path(args.workdir) if args.workdir else Path("runs") / cfg_path.stem
-    summary = train(cfg, workdir, progress=not args.no_progress)
+    summary = train(cfg, workdir, progress=not args.no_progress, fresh=args.fresh)
     import jax
 
     from adapt_jax.evaluate import format_table
@@ -258,8 +320,10 @@ def cmd_predict(args) -> int:
     from adapt_jax.model.adapt import ADAPT, resolve_cpu_kernels
     from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, replicate
 
-    fmt = _check_format(args.format)
-    path = _check_input(args.input, fmt)
+    source = _data_source(args)
+    if source is None:
+        raise UsageError("give the data to predict: --data FORMAT:PATH or --format F --input PATH")
+    fmt, path = source
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
     if not Path(args.checkpoint).exists():
@@ -333,7 +397,7 @@ def _one_line(e: BaseException) -> str:
         where = "host" if isinstance(e, MemoryError) else "device"
         return (f"out of {where} memory ({msg}); use a smaller train.batch_size (--batch-size for eval and "
                 f"predict) or smaller padding buckets (data.agent_buckets, data.lane_buckets)")
-    known = ("CLIError", "ConfigError", "CheckpointError", "DataError", "NonFiniteError")
+    known = ("CLIError", "UsageError", "ConfigError", "CheckpointError", "DataError", "NonFiniteError")
     return msg if type(e).__name__ in known else f"{type(e).__name__}: {msg}"
 
 
@@ -384,6 +448,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         code = 128 + int(getattr(e, "signum", signal.SIGINT))  # 130 for Ctrl-C, 143 for SIGTERM
     except SystemExit:
         raise
+    except UsageError as e:
+        if debug:
+            raise
+        print(f"{PROG}: error: {_one_line(e)} (see --help)", file=sys.stderr)
+        code = 2
     except BaseException as e:  # one clear line unless --debug
         if debug:
             raise

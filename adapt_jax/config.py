@@ -24,9 +24,32 @@ from typing import Any, Mapping, Optional, Sequence, Union
 
 from adapt_jax.model.adapt import ModelConfig
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = REPO_ROOT / "configs"
-DEFAULT_CONFIG = "synthetic"  # configs/synthetic.py
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # shipped in the package
+DEFAULT_CONFIG = "synthetic"  # adapt_jax/configs/synthetic.py
+DATA_DIR_VARIABLE = "ADAPT_DATA_DIR"
+
+
+def data_dir() -> Path:
+    """Where `$ADAPT_DATA_DIR` in a data path points: the environment variable, else
+    `shared/data` beside the checkout this package runs from, else `../shared/data` from
+    the working directory."""
+    env = os.environ.get(DATA_DIR_VARIABLE)
+    if env:
+        return Path(env)
+    checkout = Path(__file__).resolve().parents[1]
+    if (checkout / "pyproject.toml").exists() and (checkout.parent / "shared" / "data").is_dir():
+        return checkout.parent / "shared" / "data"
+    return Path("..") / "shared" / "data"
+
+
+def expand_data_path(path: Optional[str]) -> Optional[str]:
+    """`path` with a leading `$ADAPT_DATA_DIR` (or `${ADAPT_DATA_DIR}`) replaced by `data_dir()`."""
+    if path is None:
+        return None
+    for token in (f"${{{DATA_DIR_VARIABLE}}}", f"${DATA_DIR_VARIABLE}"):
+        if path.startswith(token):
+            return str(data_dir()) + path[len(token):]
+    return path
 
 
 class ConfigError(ValueError):
@@ -81,6 +104,7 @@ class TrainConfig:
     # compared on the periodic evaluations' set (the first eval_batches batches)
     time_budget_s: Optional[float] = None  # stop early (checkpoint + final eval) after this
     num_plots: int = 6  # validation scenes plotted at the end
+    tensorboard: bool = True  # the log's scalars also as TensorBoard events in WORKDIR/tensorboard
     pack_vectors: bool = True  # subgraphs on real vectors only (same function, faster)
     microbatch_size: Optional[int] = None  # accumulate each step's gradient over slices of this many scenes
     # gradients all-reduced as one flat buffer (each device its own rows); none: when the

@@ -245,8 +245,10 @@ def _validation_scenes(dc: "DataConfig") -> Iterator[tuple["Scene", int]]:
     from adapt_jax import data as data_lib
     from adapt_jax.config import ConfigError
     from adapt_jax.data import DataError
+    from adapt_jax.config import expand_data_path
     from adapt_jax.train import _is_val, vectorize_options
 
+    dc = dataclasses.replace(dc, path=expand_data_path(dc.path), val_path=expand_data_path(dc.val_path))
     opts = dict(dc.load_options)
     keep: Optional[float] = None  # a val_fraction to split by scenario id, as build_datasets does
     if dc.format == "synthetic":

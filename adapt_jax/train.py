@@ -55,7 +55,8 @@ from tqdm.auto import tqdm
 from adapt_jax import data as data_lib
 from adapt_jax import jsonio
 from adapt_jax.batch import Batch, empty_batch
-from adapt_jax.config import Config, ConfigError, DataConfig, TrainConfig, config_diff, save_config
+from adapt_jax.config import (Config, ConfigError, DataConfig, TrainConfig, config_diff, expand_data_path,
+                              save_config)
 from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedScene
 from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, random_scale
 from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
@@ -482,6 +483,7 @@ def build_datasets(dc: DataConfig, *, progress: bool = False, train: bool = True
     `val_path` the INTERACTION reader's file split is used ("train"/"val"), and for the
     other formats a deterministic `val_fraction` of the scenes (by scenario id)."""
     common = dict(max_scenes=dc.max_scenes, progress=progress)
+    dc = dataclasses.replace(dc, path=expand_data_path(dc.path), val_path=expand_data_path(dc.val_path))
     if dc.format != "synthetic" and dc.path is None:
         raise ConfigError(f"data.path is required for format {dc.format!r} (e.g. --set data.path=DIR)")
     none: Sequence[VectorizedScene] = []
@@ -575,6 +577,59 @@ class JsonlLog:
         if self.enabled:
             with open(self.path, "a") as f:
                 f.write(json.dumps(record, default=jsonio.plain) + "\n")
+
+
+class TensorBoardLog:
+    """The log's numeric fields as TensorBoard scalars ("train/loss", "val/minFDE_6", ...)
+    in event files under `logdir` (tensorboardX: no TensorFlow). Off with a one-line warning
+    where tensorboardX is missing. `tensorboard --logdir runs/` shows every run."""
+
+    def __init__(self, logdir: Path, enabled: bool = True):
+        self.writer = None
+        if not enabled:
+            return
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            warnings.warn("TensorBoard logs off: tensorboardX is not installed (pip install tensorboardX)",
+                          stacklevel=2)
+            return
+        self.writer = SummaryWriter(str(logdir), flush_secs=30)
+
+    def write(self, record: dict) -> None:
+        if self.writer is None:
+            return
+        kind, step = record.get("kind", "train"), int(record.get("step", 0))
+        prefix = "val_final" if record.get("final") else kind
+        for key, value in record.items():
+            if key in ("kind", "step", "final") or isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if math.isfinite(value):
+                self.writer.add_scalar(f"{prefix}/{key}", value, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+class RunLog:
+    """log.jsonl and, if on, TensorBoard: the same records."""
+
+    def __init__(self, workdir: Path, enabled: bool = True, tensorboard: bool = True):
+        self.jsonl = JsonlLog(workdir / "log.jsonl", enabled=enabled)
+        self.tb = TensorBoardLog(workdir / "tensorboard", enabled=enabled and tensorboard)
+        self.path = self.jsonl.path
+
+    def truncate_after(self, step: int) -> None:
+        self.jsonl.truncate_after(step)
+
+    def write(self, record: dict) -> None:
+        self.jsonl.write(record)
+        self.tb.write(record)
+
+    def close(self) -> None:
+        self.tb.close()
 
 
 def _clean(d: dict) -> dict:
@@ -683,7 +738,34 @@ def git_commit() -> Optional[str]:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
-def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[int] = None) -> dict:
+RUN_FILES = ("checkpoints", "best", "log.jsonl", "eval.json", "plots", "tensorboard", "config.json")
+
+
+def clear_run(workdir: Path) -> None:
+    """Removes what `train` wrote in `workdir` (`RUN_FILES`); other files stay."""
+    import shutil
+
+    for name in RUN_FILES:
+        p = Path(workdir) / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def finished_run(workdir: Path, latest_step: Optional[int]) -> Optional[dict]:
+    """eval.json of `workdir` when it holds a run that ended at its latest checkpoint, else None."""
+    path = Path(workdir) / "eval.json"
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    done = summary.get("runtime", {}).get("num_steps") if isinstance(summary, dict) else None
+    return summary if done is not None and latest_step is not None and int(done) == int(latest_step) else None
+
+
+def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[int] = None,
+          fresh: bool = False) -> dict:
     """Trains `cfg` in `workdir` (resuming from its latest checkpoint, if any) and returns
     the final evaluation (the content of workdir/eval.json).
 
@@ -691,11 +773,18 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     (last `keep_last`), best/ (best `best_metric`), eval.json and plots/*.png.
     `stop_after`: return right after that global step without saving or evaluating, as if
     the process were killed there (tests of the resume). Ctrl-C (SIGINT) in the loop
-    finishes the step, saves a checkpoint and raises KeyboardInterrupt naming it."""
+    finishes the step, saves a checkpoint and raises KeyboardInterrupt naming it. A workdir
+    whose run has finished is left as it is (its eval.json returned); `fresh`: remove the
+    workdir's run first (`RUN_FILES`) and train from step 0."""
     from adapt_jax import plots
     from adapt_jax.checkpoint import Checkpointer
 
     t_wall = time.perf_counter()
+
+    def say(message: str) -> None:
+        if progress and jax.process_index() == 0:
+            tqdm.write(message, file=sys.stderr)
+
     commit = git_commit()  # of the code that runs (read now: the checkout may change during the run)
     maybe_initialize_distributed()
     tc, dc = cfg.train, cfg.data
@@ -707,10 +796,18 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     if tc.microbatch_size:
         check_batch_size(tc.microbatch_size, mesh, "train.microbatch_size")
 
+    if fresh and primary:
+        clear_run(workdir)
     ckpt = Checkpointer(workdir, keep_last=tc.keep_last)
     resuming = ckpt.latest_step() is not None
     if resuming:
         _check_resume_config(workdir, cfg)
+        finished = finished_run(workdir, ckpt.latest_step())
+        if finished is not None:
+            ckpt.close()
+            say(f"{workdir} holds a finished run ({ckpt.latest_step()} steps): nothing to do; its results are in "
+                f"{workdir / 'eval.json'} (--fresh trains it again)")
+            return finished
     if primary:
         save_config(cfg, workdir / "config.json")
 
@@ -728,7 +825,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     narrow = reads_narrow(cfg.model)
     it = PrefetchIterator(train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
                           augment=make_augment(dc), prefetch=dc.prefetch, balance=balance, narrow=narrow)
-    log = JsonlLog(workdir / "log.jsonl", enabled=primary)
+    log = RunLog(workdir, enabled=primary, tensorboard=tc.tensorboard)
     best: Optional[float] = None
     elapsed0 = 0.0
     clock = LoopClock()
@@ -743,6 +840,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         _warm_pack_floor(eval_step, lambda: (b for b, _ in eval_batches(val_ds, tc.batch_size, spec, narrow)),
                          limit=None)
     if resuming:
+        say(f"resuming from step {ckpt.latest_step()} of {tc.num_steps} in {workdir}")
         state, meta = ckpt.restore(state)
         it.restore(meta["data"])
         step_fn.set_floor(meta.get("pack_floor"))
@@ -801,6 +899,10 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             handler = signal.signal(signum, on_signal)
             previous[signum] = signal.SIG_DFL if handler is None else handler
     try:
+        if step < tc.num_steps:
+            say(f"compiling the training step ({model_cfg.hidden} wide, {int(mesh.devices.size)} device(s), "
+                f"{tc.batch_size // (tc.microbatch_size or tc.batch_size)} microbatch(es), C++ kernels "
+                f"{'on' if model_cfg.cpu_kernels else 'off'})")
         while step < tc.num_steps:
             t0 = time.perf_counter()
             host_batch = next(it)
@@ -809,8 +911,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             m = jax.device_get(m)
             t2 = time.perf_counter()
             if step == start_step:  # the first step of a process compiles
-                if progress and primary:
-                    bar.write(f"first step (with compilation) took {t2 - t0:.0f} s")
+                say(f"first step (with compilation) took {t2 - t0:.0f} s")
             else:
                 clock.add(t1 - t0, t2 - t0)
             if not bool(m["finite"]):
@@ -886,12 +987,16 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         if primary:
             jsonio.write_json(workdir / "eval.json", summary)
             plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
+        wall = summary["runtime"]["wall_s"]
+        say(f"done: {step} steps, {int(wall // 3600)}:{int(wall % 3600 // 60):02d}:{int(wall % 60):02d} wall; "
+            f"results in {workdir} (eval.json, plots/, tensorboard/, checkpoints/)")
         return summary
     finally:
         restore_handlers()
         bar.close()
         it.close()
         ckpt.close()
+        log.close()
 
 
 def _warm_pack_floor(step: PackedStep, make_batches: Callable[[], Any], limit: Optional[int] = 64) -> None:

@@ -270,7 +270,7 @@ def test_cache_round_trip(tmp_path):
     assert sorted(os.listdir(tmp_path / "c")) == ["manifest.json", "shard-00000.npz", "shard-00001.npz",
                                                  "shard-00002.npz"]  # no temporary left over
     for a, b in zip(vs, cache):
-        assert_same_scene(a, b)
+        assert_same_scene(a, b.widened())
     assert cache[4].narrow  # stored without the zero columns, read back narrow
     assert_same_scene(cache[4].widened(), vs[4])
     assert_same_scene(cache[-1].widened(), vs[-1])

@@ -63,7 +63,7 @@ def test_train_writes_checkpoints_eval_and_plots(trained, capsys):
     assert keys == {"minADE_1", "minFDE_1", "MR_1", "minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6",
                     "MR_interaction_1", "MR_interaction_6",
                     "num_scored_agents", "num_scenes", "joint_minADE_6", "joint_minFDE_6"}
-    assert set(ev) == keys | {"constant_velocity"} and set(ev["constant_velocity"]) == keys
+    assert set(ev) == keys | {"constant_velocity", "runtime"} and set(ev["constant_velocity"]) == keys
     assert ev["num_scenes"] == 4 and ev["num_scored_agents"] > 0
     assert ev["constant_velocity"]["num_scored_agents"] == ev["num_scored_agents"]
     for k in keys - {"num_scenes", "num_scored_agents"}:
@@ -158,20 +158,20 @@ def test_errors_are_one_line(argv, needle, capsys):
 
 
 def test_errors_on_a_real_checkpoint(trained, tmp_path, capsys):
-    cases = [
-        (["eval", "--checkpoint", str(trained), "--data", "kitti:/x"], "unknown data format 'kitti'"),
+    cases = [  # usage errors exit 2, the others 1
+        (["eval", "--checkpoint", str(trained), "--data", "kitti:/x"], "unknown data format 'kitti'", 2),
         (["predict", "--checkpoint", str(trained), "--format", "kitti", "--input", ".", "--out", "p.npz"],
-         "unknown data format 'kitti'; valid formats: argoverse1, av2, interaction, synthetic"),
+         "unknown data format 'kitti'; valid formats: argoverse1, av2, interaction, synthetic", 2),
         (["predict", "--checkpoint", str(trained), "--format", "argoverse1", "--input",
-          str(tmp_path / "missing"), "--out", "p.npz"], f"{tmp_path / 'missing'}: no such file or folder"),
+          str(tmp_path / "missing"), "--out", "p.npz"], f"{tmp_path / 'missing'}: no such file or folder", 1),
         (["eval", "--checkpoint", str(trained), "--data", "interaction:"],
-         "the PATH of --data FORMAT:PATH is required"),
-        (["eval", "--checkpoint", str(trained), "--data", ":/x"], "the FORMAT of --data FORMAT:PATH is required"),
-        (["eval", "--checkpoint", str(tmp_path)], "no config.json"),
-        (["train", "--workdir", str(trained), *_set(*TINY, "train.seed=3")], "different config"),
+         "the PATH of --data FORMAT:PATH is required", 2),
+        (["eval", "--checkpoint", str(trained), "--data", ":/x"], "the FORMAT of --data FORMAT:PATH is required", 2),
+        (["eval", "--checkpoint", str(tmp_path)], "no config.json", 1),
+        (["train", "--workdir", str(trained), *_set(*TINY, "train.seed=3")], "different config", 1),
     ]
-    for argv, needle in cases:
-        assert main(argv) == 1, argv
+    for argv, needle, code in cases:
+        assert main(argv) == code, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err and needle in err, (argv, err)
 
@@ -194,3 +194,41 @@ def test_python_dash_m_entry_point():
     assert proc.returncode == 0
     for cmd in ("train", "eval", "predict"):
         assert cmd in proc.stdout
+
+
+def test_eval_json_says_what_ran_and_tensorboard_has_the_scalars(trained):
+    ev = json.loads((trained / "eval.json").read_text())
+    rt = ev["runtime"]
+    assert rt["cpu_kernels"] is False and "16 features" in rt["cpu_kernels_off_reason"]  # 8-wide heads
+    assert rt["devices"] == jax.device_count() and rt["microbatches"] == 1 and rt["num_steps"] == 8
+    assert rt["steps_per_s"] > 0 and 0 <= rt["data_wait_fraction"] < 1 and rt["wall_s"] > 0
+    assert rt["jax"] == jax.__version__ and "commit" in rt
+    events = list((trained / "tensorboard").glob("events.out.tfevents.*"))
+    assert events
+    from tensorboardX.proto import event_pb2  # read back what was written
+    from tensorboard_records import read_records
+
+    tags = set()
+    for path in events:
+        for record in read_records(path):
+            e = event_pb2.Event.FromString(record)
+            tags |= {v.tag for v in e.summary.value}
+    assert {"train/loss", "train/lr", "train/grad_norm", "train/steps_per_s", "val/minFDE_6",
+            "val_final/minADE_6"} <= tags
+
+
+def test_a_finished_run_started_again_does_nothing_and_fresh_starts_over(trained, tmp_path, capsys):
+    import shutil
+
+    wd = tmp_path / "again"
+    shutil.copytree(trained, wd)
+    log_before, eval_before = (wd / "log.jsonl").read_text(), (wd / "eval.json").read_text()
+    args = ["train", "--config", str(REPO / "configs" / "synthetic.py"), *_set(*TINY), "--workdir", str(wd)]
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "holds a finished run (8 steps): nothing to do" in capsys.readouterr().err
+    assert (wd / "log.jsonl").read_text() == log_before and (wd / "eval.json").read_text() == eval_before
+    assert main(args + ["--fresh", "--no-progress"]) == 0
+    rows = [json.loads(l) for l in (wd / "log.jsonl").read_text().splitlines()]
+    assert len(rows) == len(log_before.splitlines())  # retrained from step 0, no duplicate rows
+    assert sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit()) == [6, 8]

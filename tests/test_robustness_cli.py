@@ -21,9 +21,9 @@ REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC = str(REPO / "configs" / "synthetic.py")
 
 
-def assert_one_line_error(capsys, code: int, *needles: str) -> str:
+def assert_one_line_error(capsys, code: int, *needles: str, status: int = 1) -> str:
     out = capsys.readouterr()
-    assert code == 1, (code, out.err[-2000:])
+    assert code == status, (code, out.err[-2000:])
     lines = out.err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in out.err, out.err[-2000:]
     assert lines[0].startswith("adapt-jax: error: "), lines[0]
@@ -145,7 +145,8 @@ def test_eval_and_predict_errors(case, ckpts, capsys, tmp_path):
     argv, needles = CASES[case](ckpts)
     if argv[0] == "predict":
         argv[-1] = str(tmp_path / "p.npz")
-    assert_one_line_error(capsys, main(argv), *needles)
+    usage = case in ("wrong-format", "predict-wrong-format")  # a command line that cannot run: status 2
+    assert_one_line_error(capsys, main(argv), *needles, status=2 if usage else 1)
     assert not (tmp_path / "p.npz").exists()
 
 

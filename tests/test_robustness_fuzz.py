@@ -11,7 +11,7 @@ timestamps out of order, garbage bytes) and checks the reader's contract:
   are all finite (`Batch.validate()` plus explicit checks), so the model never gets NaN.
 
 Runs are deterministic (`derandomize=True`; set ADAPT_FUZZ_EXAMPLES=N for a longer random
-run); the named cases of the issue are pinned with `@example` so that each runs every time.
+run); the damage cases listed above are pinned with `@example` so that each runs every time.
 """
 from __future__ import annotations
 

@@ -173,7 +173,7 @@ class Runner:
         return proc, _records(trace)
 
     def run_processes(self, workdir: Path, hooks: Sequence[dict]) -> list[tuple[subprocess.CompletedProcess, list]]:
-        """One multi-host run on this machine: len(hooks) processes (one CPU device each)
+        """One multi-host run on the local host: len(hooks) processes (one CPU device each)
         joined by `jax.distributed` through a local coordinator; hooks[i] for process i."""
         with socket.socket() as sock:  # a free port for the coordinator
             sock.bind(("127.0.0.1", 0))

@@ -20,7 +20,9 @@ import hashlib
 import importlib
 import json
 import os
+import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence, Union
@@ -234,10 +236,20 @@ def cached(
     paths: list = [] if path is None else [path] if isinstance(path, (str, os.PathLike)) else list(path)
     load_options, vectorize_options = dict(load_options or {}), dict(vectorize_options or {})
     options = dict(format=format, load=load_options, vectorize=vectorize_options, extra_focals=extra_focals)
+    if format == "interaction":  # lanes from lanelet2's centerlines or from the boundaries
+        from adapt_jax.data.lanelet2_osm import centerline_source
+
+        options["centerlines"] = centerline_source()
     key = cache_key(paths, options, map_paths(format, paths, load_options), skip=cache_dir)
     root = Path(cache_dir) / f"{format}-{key}"
     if not rebuild and (root / MANIFEST).exists():
-        return SceneCache(root)
+        cache = SceneCache(root)
+        if progress:
+            tqdm.write(f"data cache: reusing {root} ({len(cache)} scenes)", file=sys.stderr)
+        return cache
+    if progress:
+        files = sum(1 for p in paths for f in (Path(p).rglob("*") if Path(p).is_dir() else [Path(p)]) if f.is_file())
+        tqdm.write(f"data cache: building {root} from {files} source file(s)", file=sys.stderr)
 
     info: dict[str, Any] = dict(sources=[str(p) for p in paths], options=options, failures=0)
 
@@ -253,7 +265,10 @@ def cached(
                         warnings.warn(f"skipped in cache: {e}", stacklevel=2)
 
     # `info` is read after the scenes are consumed, so the manifest counts the failures.
+    t0 = time.perf_counter()
     cache = write_cache(scenes(), root, shard_size=shard_size, progress=progress, info=info)
+    if progress:
+        tqdm.write(f"data cache: {len(cache)} scenes in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     if info["failures"]:
         warnings.warn(f"{info['failures']} scene(s) could not be vectorized for cache {root}", stacklevel=2)
     return cache

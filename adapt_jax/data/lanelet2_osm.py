@@ -1,4 +1,4 @@
-"""Lanelet2 maps in OSM XML (the INTERACTION dataset's format), read without lanelet2.
+"""Lanelet2 maps in OSM XML (the INTERACTION dataset's format).
 
 Nodes carry lat/lon. The INTERACTION tools put them into the metric frame of the track
 files with a UTM projection (WGS84 ellipsoid, zone from the origin's longitude, northern
@@ -6,11 +6,14 @@ hemisphere for an origin at lat >= 0) and subtract the projected origin; the dat
 origin is lat 0, lon 0 (zone 31). `project_latlon` does the same with pyproj.
 
 A lanelet is a `relation` tagged `type=lanelet` with a `left` and a `right` member way.
-Its centerline is the mean of the two boundaries after orienting the right boundary like
-the left one and resampling both to the same number of points by normalized arc length.
-The ways are often stored against the driving direction, so the lanelet (both bounds and
-the centerline) is reversed where needed to put the left boundary on the left of the
-direction of travel. Each centerline is then cut into `Lane` segments of at most 10 points.
+The XML is parsed and checked here. Centerlines are lanelet2's own where the lanelet2
+package is installed (`centerline_source()`), with points added 1 m apart; without it,
+the mean of the two boundaries after orienting the right boundary like the left one and
+resampling both to the same number of points by normalized arc length (within ~1-2 m of
+lanelet2's on tight curves). The ways are often stored against the driving direction, so
+the lanelet (both bounds and the centerline) is reversed where needed to put the left
+boundary on the left of the direction of travel. Each centerline is then cut into `Lane`
+segments of at most 10 points.
 
 Lane attributes: these maps have no turn or intersection tags, so `turn_direction` is
 TURN_NONE and `is_intersection` UNKNOWN unless a lanelet tag `turn_direction` /
@@ -145,12 +148,55 @@ def _tag_value(tags: dict, key: str, mapping: dict, default: int) -> int:
     return mapping.get(v.strip().lower(), default) if v is not None else default
 
 
+def centerline_source() -> str:
+    """"lanelet2" where the lanelet2 package is installed (`pip install 'adapt-jax[lanelet2]'`):
+    centerlines are lanelet2's own; else "bounds" (the mean of the resampled boundaries,
+    within about 1-2 m of lanelet2's on curved lanelets)."""
+    try:
+        import lanelet2  # noqa: F401
+        from lanelet2.io import Origin  # noqa: F401
+        from lanelet2.projection import UtmProjector  # noqa: F401
+    except ImportError:
+        return "bounds"
+    return "lanelet2"
+
+
+def lanelet2_centerlines(path: PathLike, origin: tuple[float, float] = DEFAULT_ORIGIN) -> dict[str, np.ndarray]:
+    """{lanelet id: (P, 2) centerline} as lanelet2 computes it, in the same metric frame
+    (lanelet2's UTM projector from `origin`). Needs the lanelet2 package."""
+    import lanelet2
+    from lanelet2.io import Origin
+    from lanelet2.projection import UtmProjector
+
+    loaded = lanelet2.io.loadRobust(str(path), UtmProjector(Origin(float(origin[0]), float(origin[1]))))
+    lmap = loaded[0] if isinstance(loaded, tuple) else loaded
+    return {str(ll.id): np.array([[p.x, p.y] for p in ll.centerline], np.float64) for ll in lmap.laneletLayer}
+
+
+def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
+    """(P, 2) polyline -> the same polyline with points at most `spacing` apart: every
+    vertex kept, each edge cut into equal pieces."""
+    points = _dedupe(points)
+    out = [points[:1]]
+    for a, b in zip(points[:-1], points[1:]):
+        n = max(int(math.ceil(np.linalg.norm(b - a) / spacing)), 1)
+        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(out)
+
+
 def parse_lanelets(
-    path: PathLike, origin: tuple[float, float] = DEFAULT_ORIGIN, spacing: float = DEFAULT_SPACING
+    path: PathLike, origin: tuple[float, float] = DEFAULT_ORIGIN, spacing: float = DEFAULT_SPACING,
+    centerlines: str = "auto",
 ) -> list[Lanelet]:
     """Parses every lanelet of an OSM map (not cached). Raises DataError(path, ...) for
-    malformed XML, bad lat/lon, or references to missing nodes/ways."""
+    malformed XML, bad lat/lon, or references to missing nodes/ways. `centerlines`:
+    "lanelet2" (lanelet2's own, points at most `spacing` apart), "bounds" (`centerline_from_bounds`)
+    or "auto" (`centerline_source()`)."""
     path = Path(path)
+    if centerlines == "auto":
+        centerlines = centerline_source()
+    if centerlines not in ("lanelet2", "bounds"):
+        raise ValueError(f"centerlines must be 'auto', 'lanelet2' or 'bounds', got {centerlines!r}")
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
@@ -214,6 +260,9 @@ def parse_lanelets(
             if m.get("type") == "relation" and m.get("role") == "yield":
                 controlled.add(m.get("ref"))
 
+    official: dict[str, np.ndarray] = {}
+    if centerlines == "lanelet2":
+        official = lanelet2_centerlines(path, origin)
     lanelets: list[Lanelet] = []
     skipped = []
     for rel in relations:
@@ -249,6 +298,12 @@ def parse_lanelets(
             # The ways are stored against the driving direction: the lanelet runs the
             # way that puts its left boundary on the left, as lanelet2 reads it.
             left, right, center = left[::-1], right[::-1], center[::-1]
+        if rid in official and len(_dedupe(official[rid])) >= 2:
+            c2 = official[rid]  # lanelet2's centerline, run in the direction found above
+            if (np.linalg.norm(c2[0] - center[-1]) + np.linalg.norm(c2[-1] - center[0])
+                    < np.linalg.norm(c2[0] - center[0]) + np.linalg.norm(c2[-1] - center[-1])):
+                c2 = c2[::-1]
+            center = _densify(c2, spacing)
         tc = _tag_value(tags, "has_traffic_control", {"yes": TRAFFIC_CONTROL_YES, "no": -1}, control)
         lanelets.append(
             Lanelet(
@@ -291,9 +346,9 @@ def lanes_from_lanelets(lanelets: list[Lanelet]) -> list[Lane]:
 
 @functools.lru_cache(maxsize=32)
 def _load_lanes_cached(
-    resolved: str, mtime_ns: int, size: int, origin: tuple[float, float], spacing: float
+    resolved: str, mtime_ns: int, size: int, origin: tuple[float, float], spacing: float, centerlines: str
 ) -> tuple[Lane, ...]:
-    return tuple(lanes_from_lanelets(parse_lanelets(resolved, origin, spacing)))
+    return tuple(lanes_from_lanelets(parse_lanelets(resolved, origin, spacing, centerlines)))
 
 
 def load_lanes(
@@ -309,4 +364,5 @@ def load_lanes(
     except OSError as e:
         raise DataError(path, f"cannot read map: {e.strerror or e}") from None
     origin = (float(origin[0]), float(origin[1]))
-    return list(_load_lanes_cached(str(resolved), st.st_mtime_ns, st.st_size, origin, float(spacing)))
+    return list(_load_lanes_cached(str(resolved), st.st_mtime_ns, st.st_size, origin, float(spacing),
+                                   centerline_source()))

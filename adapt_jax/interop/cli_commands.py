@@ -23,7 +23,8 @@ def register(sub) -> None:
                    help="the authors' checkpoint ({'state_dict': ...} or a bare state_dict)")
     p.add_argument("--multi-agent", action="store_true", help="adaptive-head (multi-agent) checkpoint")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (orbax checkpoint + config.json)")
-    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks instead of one-line errors")
     p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("compare-torch", help="run the torch reference and the JAX model on the same "
@@ -35,8 +36,9 @@ def register(sub) -> None:
                    help="adaptive head (with --official or random weights)")
     p.add_argument("--ex-list", metavar="FILE", help="official preprocessed scenes (default: synthetic)")
     p.add_argument("--scenes", type=int, default=8, help="number of scenes in the batch")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=0, help="seed of the random weights and scenes (default 0)")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show tracebacks instead of one-line errors")
     p.set_defaults(func=cmd_compare_torch)
 
 

@@ -344,7 +344,7 @@ struct Block {
 // chunk each where they get at most `most` rows), of sizes that differ by at most one row. A
 // chunk reads each of its block's weights once, so that the fewest chunks that keep every
 // thread busy are the fastest: for one scene's interaction (150 lanes, 20 agents, 2 threads)
-// 1.12x faster than chunks of 16 query rows (benchmark/NOTES.md, eleventh stop).
+// 1.12x faster than chunks of 16 query rows (docs/performance.md).
 struct Chunks {
   int64_t n, count;
 

@@ -4,22 +4,17 @@ and 60 future steps, scored agents as the benchmark marks them.
 Data: $ADAPT_DATA_DIR/av2/train and av2/val (default ../shared/data next to the
 repository); point data.path / data.val_path at a full release to train for real.
 """
-import os
-from pathlib import Path
-
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
-
-DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(head="adaptive", num_future=60, input_columns="official"),
+        model=ModelConfig(head="adaptive", num_future=60, input_columns="official", cpu_kernels=None),
         data=DataConfig(
             format="av2",
-            path=str(DATA / "av2" / "train"),
-            val_path=str(DATA / "av2" / "val"),
+            path="$ADAPT_DATA_DIR/av2/train",
+            val_path="$ADAPT_DATA_DIR/av2/val",
             load_options={"window": "native", "scored": "file"},
             frame="scene",
             cache_dir="runs/cache",

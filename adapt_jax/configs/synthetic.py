@@ -4,7 +4,7 @@ traffic scenes, sized to train in about 5 minutes on 2 CPU cores.
     adapt-jax train                                   # this config, workdir runs/synthetic
     adapt-jax train --set train.num_steps=500         # a shorter run
 
-Sizing (measured on the 2-core development machine, see the report of the training issue):
+Sizing (measured on a 2-core x86-64 CPU):
 - a small model (hidden 32, one interaction round, two subgraph layers) and one padding
   bucket per dimension (16 agents, 64 lane segments), so the step compiles once;
 - up to 16 vehicles per scene and lane points 4 m apart keep scenes inside that bucket;
@@ -15,7 +15,7 @@ Sizing (measured on the 2-core development machine, see the report of the traini
   0.569);
 - batch 32 for 2000 steps, the official (torch) initialization: minFDE_6 0.489 x constant
   velocity (2.546 vs 5.205 m). With flax's lecun-normal init the same run gave 0.531, batch
-  16 x 3000 steps 0.641, batch 48 x 1500 steps 0.535 (README, "Measured runs").
+  16 x 3000 steps 0.641, batch 48 x 1500 steps 0.535.
 """
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
@@ -23,7 +23,8 @@ from adapt_jax.model.adapt import ModelConfig
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0, input_columns="official"),
+        model=ModelConfig(hidden=32, num_heads=4, depth=1, subgraph_depth=2, head="adaptive", dropout=0.0, input_columns="official",
+                          cpu_kernels=None),
         data=DataConfig(
             format="synthetic",
             frame="scene",

@@ -12,13 +12,8 @@ validation is the reader's file split (data.val_fraction of the recordings of ea
     adapt-jax train --config interaction --workdir runs/interaction
     adapt-jax train --config interaction --set data.path=/data/INTERACTION/recorded_trackfiles
 """
-import os
-from pathlib import Path
-
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
-
-DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def config() -> Config:
@@ -26,7 +21,7 @@ def config() -> Config:
         model=ModelConfig(head="adaptive", num_future=30, input_columns="official", cpu_kernels=None),
         data=DataConfig(
             format="interaction",
-            path=str(DATA / "interaction" / "recorded_trackfiles"),
+            path="$ADAPT_DATA_DIR/interaction/recorded_trackfiles",
             load_options={"num_observed": 10, "num_future": 30, "stride": 10},
             frame="scene",
             val_fraction=0.2,

@@ -7,21 +7,16 @@ to the repository); without HD maps the scenes have no lanes (add
 `--set data.load_options.map_dir=...` when the maps are available). Validation: a
 deterministic data.val_fraction of the scenes, or data.val_path.
 """
-import os
-from pathlib import Path
-
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
-
-DATA = Path(os.environ.get("ADAPT_DATA_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 def config() -> Config:
     return Config(
-        model=ModelConfig(head="static", num_future=30, input_columns="official"),
+        model=ModelConfig(head="static", num_future=30, input_columns="official", cpu_kernels=None),
         data=DataConfig(
             format="argoverse1",
-            path=str(DATA / "argoverse1" / "forecasting"),
+            path="$ADAPT_DATA_DIR/argoverse1/forecasting",
             frame="agent",
             val_fraction=0.1,
             cache_dir="runs/cache",
