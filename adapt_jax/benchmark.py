@@ -1275,7 +1275,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cpu-async-dispatch", action="store_true",
                     help="JAX: dispatch one-device computations to XLA's thread asynchronously "
                          "(JAX's default). By default they run inline in the calling thread, as "
-                         "torch's do: a one-scene prediction 0.2-0.7 ms faster (NOTES.md)")
+                         "torch's do: a one-scene prediction 0.2-0.7 ms faster")
     ap.add_argument("--microbatch", type=int, default=None,
                     help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
                          "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")

@@ -365,7 +365,8 @@ def cmd_predict(args) -> int:
                 one = jax.tree.map(lambda x: np.asarray(x)[i : i + 1], batch)
                 ex = Example(one, traj[i], probs[i], scored[i], vs.name)
                 safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in vs.scenario_id)
-                plot_scene(ex, Path(args.plot) / f"{plotted:03d}_{safe}.png")
+                plot_scene(ex, Path(args.plot) / f"{plotted:03d}_{safe}.png", title=vs.scenario_id,
+                           to_world=vs.to_world)
                 plotted += 1
     out = {k: np.concatenate(v) for k, v in rows.items()}
     out.update(scenario_id=np.asarray(scene_info["scenario_id"], str),

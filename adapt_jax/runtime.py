@@ -3,7 +3,7 @@
 XLA-CPU maps a fresh block for each large temporary buffer of every step and frees it
 afterwards, so a step spends much of its time in page faults: 20 % of a one-core training
 step's samples were in the kernel's fault and page-zeroing paths (`perf`, see
-benchmark/NOTES.md). glibc's malloc tunables (read once, at process start) cut that: huge
+docs/performance.md). glibc's malloc tunables (read once, at process start) cut that: huge
 pages for its mappings (the machine's transparent huge pages are `madvise`) and freed
 blocks of up to 32 MB kept for reuse. `reexec_with_malloc_tuning` restarts the program
 with them set; `ADAPT_MALLOC_TUNING=0` turns it off. Library use (`import adapt_jax`) is

@@ -292,7 +292,7 @@ def sharded_value_and_grad(loss_fn: Callable, params: Any, batch: Batch, rng: ja
     dropout key folded with its index) and the weighted sums of all devices are added in
     one all-reduce of a single flat buffer. XLA would otherwise all-reduce each of the ~270
     gradient arrays as one operand of a tuple; with gloo between two processes that took
-    438 ms (of a 1.08 s step) against 13 ms for one buffer (benchmark/NOTES.md). The price is
+    438 ms (of a 1.08 s step) against 13 ms for one buffer (docs/performance.md). The price is
     compile time: splitting the buffer back into ~270 arrays doubles the full-size step's
     XLA compile (13 -> 26 s).
     `loss_fn(params, local_batch, rng)` sees the device's rows only."""
@@ -986,7 +986,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             commit=commit, resumed=resuming)
         if primary:
             jsonio.write_json(workdir / "eval.json", summary)
-            plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent)
+            plots.write_all(workdir, res.examples, log.path, multi_agent=tc.multi_agent,
+                            frame="agent frame" if dc.frame == "agent" else "scene frame")
         wall = summary["runtime"]["wall_s"]
         say(f"done: {step} steps, {int(wall // 3600)}:{int(wall % 3600 // 60):02d}:{int(wall % 60):02d} wall; "
             f"results in {workdir} (eval.json, plots/, tensorboard/, checkpoints/)")

@@ -20,8 +20,8 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
 
 They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
 and make the full-size batch-64 train step about 2× faster and one scene's prediction about
-1.7× faster on this project's 2-core CPU (measured at the eighth stop; the inference kernels
-are faster since: benchmark/NOTES.md). The sources are compiled
+1.7× faster on a 2-core AVX-512 CPU (docs/performance.md has the current figures). The
+sources are compiled
 with g++ on first use into a cache folder (`$ADAPT_KERNEL_CACHE`, default
 `$XDG_CACHE_HOME/adapt_jax` or `~/.cache/adapt_jax`), keyed by a hash of the sources and
 their headers, the flags and the jaxlib version, and written atomically.
@@ -324,7 +324,7 @@ def call_threads() -> int:
     """The threads one fused call may use (its own and helper threads): this process's CPUs
     divided among the devices that run the computation at once (the manual axes of an
     enclosing `jax.shard_map`): with a helper on a core that another device's work holds,
-    batch-64 prediction on 2 devices took 233.7 ms, without it 190.5 ms (benchmark/NOTES.md).
+    batch-64 prediction on 2 devices took 233.7 ms, without it 190.5 ms.
     The helper pool has a thread per CPU beyond the first, or $ADAPT_KERNEL_THREADS - 1."""
     mesh = jax.sharding.get_abstract_mesh()
     devices = 1

@@ -26,7 +26,7 @@ namespace adapt {
 // block's partial sums are kept in y and go on from there), so that the rows of w a block
 // of 64 columns reads (16 KB at a 512-byte stride for a 128-wide w) stay in L1. A C++
 // harness: 16-row products cycling over 40 weight matrices 1.3-1.4x faster; the one-scene
-// forward 1.01-1.02x (benchmark/NOTES.md, tenth stop).
+// forward 1.01-1.02x.
 constexpr int64_t kRows = 64;
 
 // y[r, c0 : c0 + 16 NV] (+)= x[r, i0:i1] @ w[i0:i1, c0 : c0 + 16 NV] for r < R (first: =); w

@@ -2,7 +2,7 @@
 
 `jax.random.bernoulli` on XLA-CPU runs threefry (20 rounds of 32-bit mixing per word) as
 separate, poorly vectorized kernels: on the (16, 8, 200, 200) attention probabilities of a
-batch-16 lane→lane block it took 60–130 ms, against 4 ms for this mask (benchmark/NOTES.md).
+batch-16 lane→lane block it took 60–130 ms, against 4 ms for this mask (docs/performance.md).
 Here each element's 32 random bits are a hash of its flat index and two 32-bit seeds drawn
 from the module's PRNG key (threefry, 2 words):
 

@@ -90,7 +90,7 @@ layer_norm_fn.defvjp(_ln_forward, _ln_bwd)
 class LayerNorm(nn.Module):
     """nn.LayerNorm(epsilon=1e-5, use_fast_variance=False) with the same parameters
     ("scale" ones, "bias" zeros) and a hand-fused backward pass (about 10 XLA passes
-    over the activations become 3; see benchmark/NOTES.md). `kernel`: the C++ LayerNorm
+    over the activations become 3; see docs/performance.md). `kernel`: the C++ LayerNorm
     of `adapt_jax.kernels` instead (model.cpu_kernels)."""
 
     kernel: bool = False

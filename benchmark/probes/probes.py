@@ -1,5 +1,5 @@
-"""Probes behind benchmark/NOTES.md's "Measured on 2026-12-14, third stop" and "fourth stop"
-sections.
+"""Probes of where the step's time goes (docs/performance.md): the dot shapes of the steps
+and the rates XLA reaches on them.
 
     python benchmark/probes/probes.py dots                       # dot shapes of the b16 step and the b1 forward
     taskset -c 0 python benchmark/probes/probes.py rates --threads 1 --which train_b16
