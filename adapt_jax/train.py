@@ -4,7 +4,7 @@
     from adapt_jax.train import train
     summary = train(load_config("configs/synthetic.py"), "runs/synthetic")
 
-Data parallelism: one `Mesh` over every device (axis "data"); each batch is sharded on its
+Data parallelism (adapt_jax.sharding): one `Mesh` over every device (axis "data"); each batch is sharded on its
 leading (scene) axis with `NamedSharding(mesh, P("data"))`, parameters and optimizer state
 are replicated, and XLA inserts the gradient all-reduce. The same code runs on 1 and N
 devices; the global batch size must be divisible by the device count. When the devices
@@ -34,15 +34,13 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import signal
 import sys
 import threading
 import time
 import warnings
-import zlib
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -52,17 +50,22 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
-from adapt_jax import data as data_lib
 from adapt_jax import jsonio
 from adapt_jax.batch import Batch, empty_batch
-from adapt_jax.config import (Config, ConfigError, DataConfig, TrainConfig, config_diff, expand_data_path,
-                              save_config)
-from adapt_jax.data import BucketSpec, DataError, PrefetchIterator, VectorizedScene
-from adapt_jax.data.augment import drop_static_agents, extra_focal_indices, random_scale
+from adapt_jax.config import Config, ConfigError, TrainConfig, config_diff, save_config
+from adapt_jax.data import PrefetchIterator
 from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
+# The input pipeline and the device helpers live in their own modules; their names are
+# also reachable from here (adapt_jax.train.build_datasets, ...).
+from adapt_jax.input_pipeline import (Subset, _is_val, _split, _vectorized, bucket_spec,  # noqa: F401
+                                      build_datasets, eval_batches, make_augment, reads_narrow,
+                                      vectorize_options)
 from adapt_jax.loss import adapt_loss, loss_mask
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep, resolve_cpu_kernels
 from adapt_jax.model.init import torch_like
+from adapt_jax.run_log import JsonlLog, LoopClock, RunLog, TensorBoardLog, _clean, _version, git_commit  # noqa: F401
+from adapt_jax.sharding import (agree_to_stop, batch_putter, check_batch_size, make_mesh,  # noqa: F401
+                                maybe_initialize_distributed, replicate)
 
 # Keys that may change between a run and its resume (they do not alter the trajectory of
 # the parameters up to the step already reached).
@@ -107,80 +110,6 @@ def lr_schedule(tc: TrainConfig) -> optax.Schedule:
 def make_optimizer(tc: TrainConfig) -> tuple[optax.GradientTransformation, optax.Schedule]:
     schedule = lr_schedule(tc)
     return optax.adam(schedule), schedule
-
-
-# --------------------------------------------------------------------------- devices
-
-
-def maybe_initialize_distributed() -> bool:
-    """Calls `jax.distributed.initialize()` when cluster variables announce several
-    processes; returns whether it did. Must run before any JAX computation."""
-    env = os.environ
-    multi = ("JAX_COORDINATOR_ADDRESS" in env
-             or int(env.get("SLURM_NTASKS", "1") or 1) > 1 and "SLURM_JOB_ID" in env
-             or int(env.get("OMPI_COMM_WORLD_SIZE", "1") or 1) > 1)
-    if not multi:
-        return False
-    kwargs = {}
-    if "JAX_COORDINATOR_ADDRESS" in env:
-        kwargs = dict(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
-                      num_processes=int(env["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in env else None,
-                      process_id=int(env["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in env else None)
-    try:
-        jax.distributed.initialize(**kwargs)
-    except RuntimeError as e:  # already initialized (e.g. by the caller)
-        if "already" not in str(e).lower():
-            raise
-    return True
-
-
-def agree_to_stop(signum: int, over_budget: bool) -> tuple[int, bool]:
-    """(the largest signal number any process received, 0 if none; whether any process is
-    over its time budget): the same answer on every process of a multi-host run (a
-    host-side all-gather), the inputs themselves in a single process."""
-    if jax.process_count() == 1:
-        return signum, over_budget
-    from jax.experimental import multihost_utils
-
-    flags = np.asarray(multihost_utils.process_allgather(np.array([signum, int(over_budget)], np.int32)))
-    return int(flags[:, 0].max()), bool(flags[:, 1].any())
-
-
-def make_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
-    """A 1-D mesh (axis "data") over `devices` (default: every device of every process)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("data",))
-
-
-def check_batch_size(batch_size: int, mesh: Mesh, what: str = "train.batch_size") -> None:
-    n = mesh.devices.size
-    if batch_size % n:
-        fix = n * max(1, round(batch_size / n))
-        hint = f"{what} {fix}" if what.startswith("-") else f"--set {what}={fix}"
-        raise ConfigError(f"{what}={batch_size} is not divisible by the {n} devices; "
-                          f"use a multiple of {n} (e.g. {hint})")
-
-
-def batch_putter(mesh: Mesh) -> Callable[[Batch], Batch]:
-    """A function placing a host (numpy) batch on the mesh, sharded on its leading axis."""
-    sharding = NamedSharding(mesh, P("data"))
-    if jax.process_count() == 1:
-        return lambda batch: jax.device_put(batch, sharding)
-    n, pid = jax.process_count(), jax.process_index()
-
-    def put(batch: Batch) -> Batch:
-        def local(x):
-            x = np.asarray(x)
-            rows = x.shape[0] // n
-            return jax.make_array_from_process_local_data(sharding, x[pid * rows : (pid + 1) * rows], x.shape)
-
-        return jax.tree.map(local, batch)
-
-    return put
-
-
-def replicate(tree: Any, mesh: Mesh) -> Any:
-    return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
 # --------------------------------------------------------------------------- state and step
@@ -403,248 +332,6 @@ def _step_key(tc: TrainConfig) -> TrainConfig:
                        batch_size=tc.batch_size if tc.microbatch_size else TrainConfig.batch_size)
 
 
-# --------------------------------------------------------------------------- data
-
-
-def bucket_spec(dc: DataConfig) -> BucketSpec:
-    return BucketSpec(agents=dc.agent_buckets, lanes=dc.lane_buckets, grow=dc.grow_buckets)
-
-
-def vectorize_options(dc: DataConfig) -> dict:
-    return dict(frame=dc.frame, max_lane_distance=dc.max_lane_distance, lane_metric=dc.lane_metric)
-
-
-class Subset(Sequence[VectorizedScene]):
-    """Scenes `indices` of a random-access dataset."""
-
-    def __init__(self, base: Sequence[VectorizedScene], indices: Sequence[int]):
-        self.base, self.indices = base, np.asarray(indices, np.int64)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i: int) -> VectorizedScene:  # type: ignore[override]
-        return self.base[int(self.indices[i])]
-
-
-def _vectorized(format: str, path, load_options: dict, dc: DataConfig, *, extra_focals: bool,
-                max_scenes: Optional[int], progress: bool, what: str) -> Sequence[VectorizedScene]:
-    """Vectorized scenes of one source, from the cache (built on first use) or in memory;
-    `max_scenes`: the first that many vectorized samples (extra-focal copies count, scenes
-    that fail to vectorize do not), the same with and without the cache."""
-    vopts = vectorize_options(dc)
-    if dc.cache_dir is not None:
-        ds: Sequence[VectorizedScene] = data_lib.cached(
-            format, path, dc.cache_dir, load_options=load_options, vectorize_options=vopts,
-            extra_focals=extra_focals, progress=progress)
-        if max_scenes is not None:
-            ds = Subset(ds, range(min(len(ds), max_scenes)))
-        if dc.in_memory:  # read once, in shard order: batches then never wait on a shard
-            bar = tqdm(ds, total=len(ds), desc=f"reading {what}", unit="scene", disable=not progress, leave=False)
-            ds = list(bar)
-            bar.close()
-        return ds
-    out: list[VectorizedScene] = []
-    failures = 0
-    scenes = data_lib.load(format, path, **load_options)
-    bar = tqdm(scenes, desc=f"loading {what}", unit="scene", disable=not progress, leave=False)
-    for scene in bar:
-        if max_scenes is not None and len(out) >= max_scenes:
-            break
-        for j in [None] + (extra_focal_indices(scene) if extra_focals else []):
-            try:
-                out.append(data_lib.vectorize(scene, focal=j, **vopts))
-            except DataError as e:
-                failures += 1
-                warnings.warn(f"skipped: {e}", stacklevel=2)
-    bar.close()
-    if failures:
-        warnings.warn(f"{failures} scene(s) of {path or format} could not be vectorized", stacklevel=2)
-    return out if max_scenes is None else out[:max_scenes]
-
-
-def _is_val(scenario_id: str, fraction: float) -> bool:
-    """Deterministic hold-out by scenario id (all samples of a scene land on one side)."""
-    return zlib.crc32(scenario_id.encode()) % 10_000 < fraction * 10_000
-
-
-def _split(ds: Sequence[VectorizedScene], fraction: float) -> tuple[Subset, Subset]:
-    flags = np.array([_is_val(ds[i].scenario_id, fraction) for i in range(len(ds))], bool)
-    return Subset(ds, np.flatnonzero(~flags)), Subset(ds, np.flatnonzero(flags))
-
-
-def build_datasets(dc: DataConfig, *, progress: bool = False, train: bool = True
-                   ) -> tuple[Sequence[VectorizedScene], Sequence[VectorizedScene]]:
-    """(train, val) vectorized scenes of `dc` (`train=False`: the training part is left
-    empty where it can be skipped, e.g. to evaluate).
-
-    synthetic: scenes 0..num_train-1 of `synthetic_seed` for training, the next num_val for
-    validation. Otherwise `path` for training and `val_path` for validation; without
-    `val_path` the INTERACTION reader's file split is used ("train"/"val"), and for the
-    other formats a deterministic `val_fraction` of the scenes (by scenario id)."""
-    common = dict(max_scenes=dc.max_scenes, progress=progress)
-    dc = dataclasses.replace(dc, path=expand_data_path(dc.path), val_path=expand_data_path(dc.val_path))
-    if dc.format != "synthetic" and dc.path is None:
-        raise ConfigError(f"data.path is required for format {dc.format!r} (e.g. --set data.path=DIR)")
-    none: Sequence[VectorizedScene] = []
-    if dc.format == "synthetic":
-        base = dict(dc.load_options, seed=dc.synthetic_seed)
-        train_ds = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_train, start=0), dc,
-                               extra_focals=dc.extra_focals, what="train", **common) if train else none
-        val_ds = _vectorized("synthetic", None, dict(base, num_scenes=dc.num_val, start=dc.num_train), dc,
-                             extra_focals=False, what="val", **common)
-    elif dc.val_path is not None:
-        train_ds = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=dc.extra_focals,
-                               what="train", **common) if train else none
-        val_ds = _vectorized(dc.format, dc.val_path, dict(dc.load_options), dc, extra_focals=False,
-                             what="val", **common)
-    elif dc.format == "interaction":
-        opts = dict(dc.load_options, val_fraction=dc.val_fraction)
-        train_ds = _vectorized(dc.format, dc.path, dict(opts, split="train"), dc,
-                               extra_focals=dc.extra_focals, what="train", **common) if train else none
-        val_ds = _vectorized(dc.format, dc.path, dict(opts, split="val"), dc, extra_focals=False,
-                             what="val", **common)
-    else:
-        plain = _vectorized(dc.format, dc.path, dict(dc.load_options), dc, extra_focals=False,
-                            what="scenes", **common)
-        _, val_ds = _split(plain, dc.val_fraction)
-        train_ds = none
-        if train:
-            every = plain if not dc.extra_focals else _vectorized(
-                dc.format, dc.path, dict(dc.load_options), dc, extra_focals=True, what="train", **common)
-            train_ds, _ = _split(every, dc.val_fraction)
-    if train and len(train_ds) == 0:
-        raise DataError(dc.path or dc.format, "no training scenes")
-    if len(val_ds) == 0:
-        raise DataError(dc.val_path or dc.path or dc.format,
-                        "no validation scenes (set data.val_path or a larger data.val_fraction)")
-    return train_ds, val_ds
-
-
-def make_augment(dc: DataConfig) -> Optional[Callable]:
-    """The training augmentation of `dc` as `augment(vs, rng) -> vs`, or None."""
-    if not (dc.augment_scale or dc.augment_drop_static):
-        return None
-
-    def augment(vs: VectorizedScene, rng: np.random.Generator) -> VectorizedScene:
-        if dc.augment_drop_static:
-            vs = drop_static_agents(vs, rng)
-        if dc.augment_scale:
-            vs = random_scale(vs, rng)
-        return vs
-
-    return augment
-
-
-def eval_batches(dataset: Sequence[VectorizedScene], batch_size: int, spec: BucketSpec,
-                 narrow: bool = False) -> PrefetchIterator:
-    """One pass over `dataset` in order (the last batch padded), no augmentation; yields
-    (batch, scenes). `narrow`: narrow batches (a model with input_columns="official")."""
-    return PrefetchIterator(dataset, batch_size, spec, shuffle=False, epochs=1, prefetch=2,
-                            with_scenes=True, narrow=narrow)
-
-
-def reads_narrow(model_cfg) -> bool:
-    """Whether batches for this model can be narrow (it reads only the official columns)."""
-    return model_cfg.input_columns == "official"
-
-
-# --------------------------------------------------------------------------- logging
-
-
-class JsonlLog:
-    """Appends one JSON object per line to `path` (only on process 0)."""
-
-    def __init__(self, path: Path, enabled: bool = True):
-        self.path, self.enabled = Path(path), enabled
-
-    def truncate_after(self, step: int) -> None:
-        """Drops records past `step` (a resumed run redoes those steps)."""
-        if not self.enabled or not self.path.exists():
-            return
-        keep = []
-        for line in self.path.read_text().splitlines():
-            try:
-                if json.loads(line).get("step", 0) <= step:
-                    keep.append(line)
-            except ValueError:
-                continue
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text("".join(l + "\n" for l in keep))
-        os.replace(tmp, self.path)
-
-    def write(self, record: dict) -> None:
-        if self.enabled:
-            with open(self.path, "a") as f:
-                f.write(json.dumps(record, default=jsonio.plain) + "\n")
-
-
-class TensorBoardLog:
-    """The log's numeric fields as TensorBoard scalars ("train/loss", "val/minFDE_6", ...)
-    in event files under `logdir` (tensorboardX: no TensorFlow). Off with a one-line warning
-    where tensorboardX is missing. `tensorboard --logdir runs/` shows every run."""
-
-    def __init__(self, logdir: Path, enabled: bool = True):
-        self.writer = None
-        if not enabled:
-            return
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            warnings.warn("TensorBoard logs off: tensorboardX is not installed (pip install tensorboardX)",
-                          stacklevel=2)
-            return
-        self.writer = SummaryWriter(str(logdir), flush_secs=30)
-
-    def write(self, record: dict) -> None:
-        if self.writer is None:
-            return
-        kind, step = record.get("kind", "train"), int(record.get("step", 0))
-        prefix = "val_final" if record.get("final") else kind
-        for key, value in record.items():
-            if key in ("kind", "step", "final") or isinstance(value, bool) or not isinstance(value, (int, float)):
-                continue
-            if math.isfinite(value):
-                self.writer.add_scalar(f"{prefix}/{key}", value, step)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-
-class RunLog:
-    """log.jsonl and, if on, TensorBoard: the same records."""
-
-    def __init__(self, workdir: Path, enabled: bool = True, tensorboard: bool = True):
-        self.jsonl = JsonlLog(workdir / "log.jsonl", enabled=enabled)
-        self.tb = TensorBoardLog(workdir / "tensorboard", enabled=enabled and tensorboard)
-        self.path = self.jsonl.path
-
-    def truncate_after(self, step: int) -> None:
-        self.jsonl.truncate_after(step)
-
-    def write(self, record: dict) -> None:
-        self.jsonl.write(record)
-        self.tb.write(record)
-
-    def close(self) -> None:
-        self.tb.close()
-
-
-def _clean(d: dict) -> dict:
-    """NaN/inf -> None so that the JSON is standard."""
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out[k] = _clean(v)
-        elif isinstance(v, float) and not math.isfinite(v):
-            out[k] = None
-        else:
-            out[k] = v
-    return out
-
-
 # --------------------------------------------------------------------------- loop
 
 
@@ -669,73 +356,9 @@ def _check_resume_config(workdir: Path, cfg: Config) -> None:
                           f"resume with the same config or use another --workdir")
 
 
-class LoopClock:
-    """Where the training loop's time goes after its first step: waiting for the next host
-    batch (`next(it)`) or running the step (dispatch, device time, metrics back)."""
-
-    def __init__(self):
-        self.n, self.wait, self.total = 0, 0.0, 0.0
-        self._mark = (0, 0.0, 0.0)  # at the last `window()`
-
-    def add(self, wait_s: float, total_s: float) -> None:
-        self.n, self.wait, self.total = self.n + 1, self.wait + wait_s, self.total + total_s
-
-    def window(self) -> tuple[float, float]:
-        """(steps/s, data-wait fraction) since the last call."""
-        n, w, t = self.n - self._mark[0], self.wait - self._mark[1], self.total - self._mark[2]
-        self._mark = (self.n, self.wait, self.total)
-        return (n / t if t > 0 else float("nan")), (w / t if t > 0 else float("nan"))
-
-    def rate(self) -> float:
-        return self.n / self.total if self.total > 0 else float("nan")
-
-    def step_s(self) -> float:
-        """Mean loop time per step minus its data wait: the step itself."""
-        return (self.total - self.wait) / self.n if self.n else float("nan")
-
-    def wait_fraction(self) -> float:
-        return self.wait / self.total if self.total > 0 else float("nan")
-
-    def state(self) -> list[float]:
-        return [self.n, self.wait, self.total]
-
-    def restore(self, state: Optional[Sequence[float]]) -> None:
-        if state:
-            self.n, self.wait, self.total = int(state[0]), float(state[1]), float(state[2])
-        self._mark = (self.n, self.wait, self.total)
-
-
-def _version(package: str) -> Optional[str]:
-    import importlib.metadata
-
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
 def steps_for_epochs(tc: TrainConfig, num_train: int) -> int:
     """The steps of `tc.num_epochs` passes over `num_train` scenes in batches of `tc.batch_size`."""
     return max(1, math.ceil(float(tc.num_epochs) * num_train / tc.batch_size))
-
-
-def git_commit() -> Optional[str]:
-    """The commit of the checkout this package runs from (a dirty tree gets "+dirty"), or None."""
-    import subprocess
-
-    root = Path(__file__).resolve().parents[1]
-    if not (root / ".git").exists():
-        return None
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                              text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if head.returncode != 0:
-        return None
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 RUN_FILES = ("checkpoints", "best", "log.jsonl", "eval.json", "plots", "tensorboard", "config.json")

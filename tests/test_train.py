@@ -281,11 +281,13 @@ def test_stop_and_resume_is_bitwise_equal_to_an_uninterrupted_run(tmp_path):
     assert len(la) == len(lb) > 10
     for x, y in zip(la, lb):
         assert np.array_equal(np.asarray(x), np.asarray(y))
-    assert resumed == full
+    assert resumed["runtime"]["resumed"] and not full["runtime"]["resumed"]
+    drop = lambda d: {k: v for k, v in d.items() if k != "runtime"}  # noqa: E731 (wall times differ)
+    assert drop(resumed) == drop(full)
     assert _log_records(tmp_path / "resumed") == _log_records(tmp_path / "full")
     best = lambda w: sorted(p.name for p in (w / "best").iterdir() if p.name.isdigit())
     assert best(tmp_path / "resumed") == best(tmp_path / "full")
-    assert set(full) == set(eval_keys(True)) | {"constant_velocity"}
+    assert set(full) == set(eval_keys(True)) | {"constant_velocity", "runtime"}
     assert set(full["constant_velocity"]) == set(eval_keys(True))
 
 
