@@ -124,10 +124,16 @@ def _build(cxx: str, source: str, extra: tuple[str, ...]):
         for cmd in ([cxx, *flags, "-c", str(path), "-o", str(obj)], [cxx, "-shared", str(obj), "-o", str(so)]):
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
-                err = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-                return f"building {path.name} with {cxx} failed: {err}"
+                return f"building {path.name} with {cxx} failed: {compiler_error(done.stderr)}"
         os.replace(so, lib)  # atomic: a concurrent build writes the same bytes
     return lib
+
+
+def compiler_error(stderr: str) -> str:
+    """The first line of a compiler's output that says `error:` (else its last line)."""
+    lines = [line.strip() for line in stderr.strip().splitlines() if line.strip()]
+    first = next((line for line in lines if "error:" in line), None)
+    return first or (lines[-1] if lines else "(no output)")
 
 
 def _ffi_call(target: str, result, *args, **attrs):
