@@ -135,7 +135,8 @@ BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
         "smoke",
         common=("model.hidden=16", "model.num_heads=2", "model.depth=1", "model.subgraph_depth=1",
-                "model.dropout=0.0", "train.batch_size=4", "train.num_steps=6", "train.learning_rate=1e-3",
+                "model.dropout=0.0", "train.batch_size=4", "train.microbatch_size=none", "train.num_epochs=none",
+                "train.num_steps=6", "train.learning_rate=1e-3",
                 "train.log_every=2", "train.eval_every=0", "train.checkpoint_every=1000",
                 "train.keep_last=1", "train.num_plots=0", "data.prefetch=2"),
         synthetic=("data.num_train=16", "data.num_val=8", "data.load_options.max_agents=6",
@@ -150,7 +151,8 @@ BUDGETS: dict[str, Budget] = {
     "full": Budget(
         "full",
         common=("model.hidden=32", "model.num_heads=4", "model.depth=2", "model.subgraph_depth=2",
-                "model.dropout=0.0", "train.batch_size=16", "train.num_steps=2000", "train.learning_rate=1e-3",
+                "model.dropout=0.0", "train.batch_size=16", "train.microbatch_size=none", "train.num_epochs=none",
+                "train.num_steps=2000", "train.learning_rate=1e-3",
                 "train.log_every=50", "train.eval_every=0", "train.checkpoint_every=500",
                 "train.keep_last=1", "train.num_plots=4"),
         synthetic=(),  # configs/synthetic.py's data: 4000 training and 200 validation scenes

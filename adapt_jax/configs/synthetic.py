@@ -13,9 +13,9 @@ Sizing (measured on a 2-core x86-64 CPU):
 - Adam at 3e-3 with the official x0.15 drops at 70 % and 90 % of the steps (with flax init,
   5e-3 ended at 0.605 x constant velocity, and 2e-3 stood at 0.613 at step 1500 against 3e-3's
   0.569);
-- batch 32 for 2000 steps, the official (torch) initialization: minFDE_6 0.489 x constant
-  velocity (2.546 vs 5.205 m). With flax's lecun-normal init the same run gave 0.531, batch
-  16 x 3000 steps 0.641, batch 48 x 1500 steps 0.535.
+- batch 32 for 3000 steps on 2 devices, the official (torch) initialization: minFDE_6
+  2.246 m against 5.205 m for constant velocity (0.432), 5.2 minutes wall. The same run
+  with 2000 steps ended at 0.532 (its learning-rate drops come earlier).
 """
 from adapt_jax.config import Config, DataConfig, TrainConfig
 from adapt_jax.model.adapt import ModelConfig
@@ -40,7 +40,7 @@ def config() -> Config:
         train=TrainConfig(
             batch_size=32,
             learning_rate=3e-3,
-            num_steps=2000,
+            num_steps=3000,
             multi_agent=True,
             log_every=50,
             eval_every=1000,

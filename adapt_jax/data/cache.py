@@ -236,8 +236,8 @@ def cached(
     paths: list = [] if path is None else [path] if isinstance(path, (str, os.PathLike)) else list(path)
     load_options, vectorize_options = dict(load_options or {}), dict(vectorize_options or {})
     options = dict(format=format, load=load_options, vectorize=vectorize_options, extra_focals=extra_focals)
-    if format == "interaction":  # lanes from lanelet2's centerlines or from the boundaries
-        from adapt_jax.data.lanelet2_osm import centerline_source
+    if format == "interaction" and load_options.get("centerlines", "auto") == "auto":
+        from adapt_jax.data.lanelet2_osm import centerline_source  # what "auto" reads here
 
         options["centerlines"] = centerline_source()
     key = cache_key(paths, options, map_paths(format, paths, load_options), skip=cache_dir)

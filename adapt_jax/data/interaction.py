@@ -239,9 +239,11 @@ def load_file(
     num_future: int = 30,
     stride: int = 10,
     agent_types: Optional[Sequence[str]] = ("car",),
+    centerlines: str = "auto",
 ) -> Iterator[Scene]:
     """The cases of one track file. The file and its map are read before the first scene
-    is yielded, so a bad file raises DataError on the first `next()`."""
+    is yielded, so a bad file raises DataError on the first `next()`. `centerlines`: see
+    `lanelet2_osm.parse_lanelets` ("auto": lanelet2's where it is installed)."""
     csv_path = Path(csv_path)
     tracks = read_tracks(csv_path)
     if agent_types is not None:
@@ -250,7 +252,7 @@ def load_file(
     m = find_map(csv_path, map_path)
     if not m.is_file():
         raise DataError(csv_path, f"map not found: {m} (pass map_path=...)")
-    lanes = load_lanes(m)
+    lanes = load_lanes(m, centerlines=centerlines)
     if len(tracks.frame) == 0:
         return
     yield from _cases(
@@ -270,10 +272,13 @@ def load(
     split: Optional[str] = None,
     val_fraction: float = 0.2,
     seed: int = 0,
+    centerlines: str = "auto",
 ) -> Iterator[Scene]:
     """Scenes from a track CSV or a folder of them (`vehicle_tracks_*.csv`, searched
     recursively, sorted). `map_path`: the map file or a folder of `<scenario>.osm`; by
-    default the release layout. `agent_types=None` keeps every type. `split` None, "train"
+    default the release layout. `agent_types=None` keeps every type. `centerlines`: the
+    lanes' source ("auto": lanelet2's centerlines where lanelet2 is installed, else
+    "bounds", the mean of the boundaries; `lanelet2_osm.parse_lanelets`). `split` None, "train"
     or "val" keeps only that part of `split_files` (computed over the track files of each
     file's folder, so the same file lands in the same part however it is loaded).
 
@@ -289,8 +294,10 @@ def load(
     if split not in (None, "train", "val"):
         raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
     path = Path(path)
+    if centerlines not in ("auto", "lanelet2", "bounds"):
+        raise ValueError(f"centerlines must be 'auto', 'lanelet2' or 'bounds', got {centerlines!r}")
     opts = dict(map_path=map_path, num_observed=num_observed, num_future=num_future,
-                stride=stride, agent_types=agent_types)
+                stride=stride, agent_types=agent_types, centerlines=centerlines)
 
     if path.is_dir():
         files = sorted(path.rglob(TRACK_GLOB))

@@ -352,7 +352,8 @@ def _load_lanes_cached(
 
 
 def load_lanes(
-    path: PathLike, origin: tuple[float, float] = DEFAULT_ORIGIN, spacing: float = DEFAULT_SPACING
+    path: PathLike, origin: tuple[float, float] = DEFAULT_ORIGIN, spacing: float = DEFAULT_SPACING,
+    centerlines: str = "auto",
 ) -> list[Lane]:
     """All lane segments of a lanelet2 OSM map, metric frame. Parsed once per file
     (cached on the resolved path and its modification time); the returned list is new
@@ -364,5 +365,5 @@ def load_lanes(
     except OSError as e:
         raise DataError(path, f"cannot read map: {e.strerror or e}") from None
     origin = (float(origin[0]), float(origin[1]))
-    return list(_load_lanes_cached(str(resolved), st.st_mtime_ns, st.st_size, origin, float(spacing),
-                                   centerline_source()))
+    source = centerline_source() if centerlines == "auto" else centerlines
+    return list(_load_lanes_cached(str(resolved), st.st_mtime_ns, st.st_size, origin, float(spacing), source))
