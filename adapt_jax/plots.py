@@ -232,17 +232,25 @@ def plot_learning_curve(log_path, path, *, constant_velocity: Optional[dict] = N
     """Validation minADE_6, minFDE_6 and miss rates against step (bottom axis) and wall
     time (top axis), with constant velocity (`constant_velocity`: eval.json's block, else
     the log's) and optional reference values (`paper`: {metric: value}) as lines."""
-    rows = [r for r in learning_curve(read_log(log_path)) if not r["final"]]
+    every = learning_curve(read_log(log_path))
+    rows = [r for r in every if not r["final"]]
+    final = [r for r in every if r["final"]][-1:]  # the whole validation split, drawn as a star
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
     cv = constant_velocity or {}
     panels = [("minADE_6", "minADE_6 (m)"), ("minFDE_6", "minFDE_6 (m)"), ("MR_interaction_6", "miss rate")]
     for ax, (key, ylabel) in zip(axes, panels):
         x, y = _finite([r["step"] for r in rows], [r.get(key) for r in rows])
         ax.plot(x, y, "o-", color="tab:blue", ms=4, lw=1.3, label="ADAPT (validation)")
+        fx, fy = _finite([r["step"] for r in final], [r.get(key) for r in final])
+        if fx:
+            ax.plot(fx, fy, "*", color="tab:blue", ms=11, label=f"final: {fy[0]:.3g}")
         if key == "MR_interaction_6":
             x2, y2 = _finite([r["step"] for r in rows], [r.get("MR_6") for r in rows])
             ax.plot(x2, y2, "s--", color="tab:purple", ms=3, lw=1.0, label="MR_6 (2 m)")
             ax.lines[0].set_label("MR_interaction_6")
+            fx, fy = _finite([r["step"] for r in final], [r.get("MR_6") for r in final])
+            if fx:
+                ax.plot(fx, fy, "*", color="tab:purple", ms=9, label=f"final MR_6: {fy[0]:.3g}")
         base = cv.get(key) if cv else (rows[-1].get(f"cv_{key}") if rows else None)
         if base is not None:
             ax.axhline(base, color="0.35", ls=":", lw=1.3, label="constant velocity")
@@ -253,7 +261,7 @@ def plot_learning_curve(log_path, path, *, constant_velocity: Optional[dict] = N
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        times = [(r["step"], r["time_s"]) for r in rows if r.get("time_s") is not None]
+        times = [(r["step"], r["time_s"]) for r in rows + final if r.get("time_s") is not None]
         if len(times) >= 2:
             steps, secs = np.array(times, np.float64).T
             top = ax.secondary_xaxis("top", functions=(lambda s: np.interp(s, steps, secs) / 60,
