@@ -21,7 +21,6 @@ SLOW_MODULES = {
     "test_robustness_limits.py",
     "test_testing_kit.py",
     "test_train_microbatch.py",
-    "test_trajectory_form.py",
 }
 SLOW_TESTS = {
     "test_data_interaction.py::test_every_real_track_file_loads",

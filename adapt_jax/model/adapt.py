@@ -51,15 +51,10 @@ class ModelConfig:
     # fills (batch.OFFICIAL_*_COLUMNS; agents 10 of 128, lanes 18), the same function when
     # the others are 0, as every loader here writes them. "all": every column (any vectors).
     input_columns: str = "all"
-    # "official": get_trajectory's 29 points are positions (the paper's decoder).
-    # "line_offsets": they are offsets from the straight line between the current position and
-    # the refined endpoint (decoder.add_line): not the official function, opt-in.
-    trajectory_form: str = "official"
 
     def validate(self) -> "ModelConfig":
         choices = dict(head=("adaptive", "static"), interaction_order=("iterative", "sequential"),
-                       subgraphs=("dual", "shared"), init=("flax", "torch"), input_columns=("all", "official"),
-                       trajectory_form=("official", "line_offsets"))
+                       subgraphs=("dual", "shared"), init=("flax", "torch"), input_columns=("all", "official"))
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ValueError(f"model.{key} must be one of {allowed}, got {getattr(self, key)!r}")
@@ -205,8 +200,7 @@ class ADAPT(nn.Module):
         self.interaction_module = InteractionModule(c.hidden, c.num_heads, c.depth, c.dropout,
                                                     c.interaction_order, cpp)
         self.trajectory_decoder = TrajectoryDecoder(c.head, c.num_modes, c.num_future,
-                                                    c.stop_gradient, c.refinement, cpp,
-                                                    line_offsets=c.trajectory_form == "line_offsets")
+                                                    c.stop_gradient, c.refinement, cpp)
 
     def __call__(self, batch: Batch, deterministic: bool = True,
                  pack: Optional[PackBudget] = None) -> ModelOutput:

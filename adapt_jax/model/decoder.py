@@ -28,7 +28,6 @@ class TrajectoryDecoder(nn.Module):
     refinement: bool = True
     kernels: bool = False  # LayerNorms and weight gradients in C++ (model.cpu_kernels)
     fused: bool = True  # with `kernels`, inference in one C++ call
-    line_offsets: bool = False  # model.trajectory_form == "line_offsets" (see `add_line`)
 
     @nn.compact
     def __call__(self, agent_features: jax.Array, meta: jax.Array, inference: bool = False,
@@ -38,15 +37,6 @@ class TrajectoryDecoder(nn.Module):
         `mask` (..., A), 0 for the agents it leaves out. `inference` with `kernels` on rows (G,
         n, D), packed or padded: the forward pass in one C++ call (`kernels.trajectory_decoder`),
         which decodes only the rows of `mask`."""
-        out = self._decode(agent_features, meta, inference, mask)
-        if not self.line_offsets:
-            return out
-        trajectories = add_line(out[0], meta, self.stop_gradient)
-        if mask is not None:
-            trajectories = jnp.where(mask[..., None, None, None], trajectories, 0.0)
-        return (trajectories, *out[1:])
-
-    def _decode(self, agent_features, meta, inference, mask):
         K, T = self.num_modes, self.num_future
         if (inference and self.kernels and self.fused and self.refinement and agent_features.ndim == 3
                 and 2 * K <= 64 and T >= 2 and not self.is_initializing()):
@@ -75,21 +65,6 @@ class TrajectoryDecoder(nn.Module):
             return trajectories, logits, endpoints
         return tuple(jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - mask.ndim)), o, 0.0)
                      for o in (trajectories, logits, endpoints))
-
-
-def add_line(trajectories: jax.Array, meta: jax.Array, stop_gradient: bool = True) -> jax.Array:
-    """trajectories (..., A, K, T, 2) whose first T - 1 points are read as offsets from the
-    straight line between the current position (meta x, y) and the final point: point t
-    (1-based) becomes offset_t + c + (t / T) (e - c), e the final point (stopped gradient,
-    as the official decoder detaches the endpoint it feeds to `get_trajectory`). Not the
-    official function: model.trajectory_form="line_offsets" only."""
-    T = trajectories.shape[-2]
-    current = meta[..., None, None, 1:3]  # (..., A, 1, 1, 2)
-    end = trajectories[..., -1:, :]  # (..., A, K, 1, 2)
-    end = jax.lax.stop_gradient(end) if stop_gradient else end
-    frac = (jnp.arange(1, T, dtype=trajectories.dtype) / T)[:, None]  # (T - 1, 1)
-    line = current + frac * (end - current)  # (..., A, K, T - 1, 2)
-    return jnp.concatenate([trajectories[..., :-1, :] + line, trajectories[..., -1:, :]], axis=-2)
 
 
 # Inference (model.cpu_kernels): the forward pass in one C++ call, differentiated through the
