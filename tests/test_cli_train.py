@@ -69,7 +69,7 @@ def test_train_writes_checkpoints_eval_and_plots(trained, capsys):
     for k in keys - {"num_scenes", "num_scored_agents"}:
         assert np.isfinite(ev[k]) and np.isfinite(ev["constant_velocity"][k]), k
     plots = sorted(p.name for p in (wd / "plots").glob("*.png"))
-    assert plots == ["loss.png", "scene_00.png", "scene_01.png"]
+    assert plots == ["learning_curve.png", "loss.png", "scene_00.png", "scene_01.png"]  # validations at 4 and 8
     for p in (wd / "plots").glob("*.png"):
         assert p.read_bytes()[:8] == PNG and p.stat().st_size > 10_000
     log = [json.loads(l) for l in (wd / "log.jsonl").read_text().splitlines()]

@@ -22,7 +22,7 @@ def _block(heading: str) -> str:
 def test_load_predict_plot_example(tmp_path, monkeypatch):
     code = _block("## Python: load a checkpoint").replace('"pretrained/interaction"',
                                                             repr(str(REPO / "pretrained" / "interaction")))
-    code = code.replace('"../shared/data/', repr(str(DATA_DIR) + "/")[:-1])
+    code = code.replace("../shared/data/", str(DATA_DIR) + "/")
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
