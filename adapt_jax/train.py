@@ -71,7 +71,7 @@ from adapt_jax.sharding import (agree_to_stop, batch_putter, check_batch_size, m
 # the parameters up to the step already reached).
 RESUMABLE_KEYS = {"train.num_steps", "train.log_every", "train.eval_every", "train.eval_batches",
                   "train.checkpoint_every", "train.keep_last", "train.time_budget_s",
-                  "train.num_plots", "data.prefetch", "data.cache_dir"}
+                  "train.num_plots", "train.tensorboard", "data.prefetch", "data.cache_dir", "data.in_memory"}
 
 
 class Interrupted(KeyboardInterrupt):
