@@ -280,7 +280,7 @@ def cmd_eval(args) -> int:
 
     import jax
 
-    from adapt_jax.train import _version, git_commit
+    from adapt_jax.run_log import _version, git_commit
 
     t0 = time.perf_counter()
     model_cfg, kernels_off = resolve_cpu_kernels(cfg.model)

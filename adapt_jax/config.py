@@ -80,7 +80,7 @@ class DataConfig:
     augment_drop_static: bool = True  # drop non-focal agents that moved < 1 m with p = 0.1
     extra_focals: bool = False  # also train on each fully observed agent that moved > 6 m as focal
     cache_dir: Optional[str] = None  # preprocessing cache (adapt_jax.data.cached); None: in memory
-    in_memory: bool = True  # read the whole cache into memory once (narrow vectors: ~1.5 GB for INTERACTION)
+    in_memory: bool = True  # read the whole cache into memory once (narrow: ~97 KB a scene, ~1.2 GB for INTERACTION)
     prefetch: int = 4  # batches built ahead by the background thread
 
 

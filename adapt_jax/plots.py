@@ -26,6 +26,16 @@ MODE_COLORS = ("tab:orange", "tab:purple", "tab:cyan", "tab:pink", "tab:olive", 
                "gold", "tab:gray")  # per mode (analysis figures)
 
 
+def _save(fig, path, dpi: int) -> Path:
+    """Writes `fig` to `path` (PNG, parent folders made) and closes it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def _lane_segments(lane_vectors: np.ndarray, lane_mask: np.ndarray) -> np.ndarray:
     """(L, Vl, F), (L, Vl) -> (n, 2, 2) segments start -> end of the real lane vectors."""
     v = lane_vectors[lane_mask]
@@ -140,12 +150,7 @@ def plot_scene(
                       label=f"{K} predicted modes (marker area ~ probability)"),
                Line2D([], [], color="0.55", lw=1.0, label="other agents")]
     ax.legend(handles=handles, fontsize=7, loc="upper left", framealpha=0.85)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def read_log(log_path) -> list[dict]:
@@ -203,12 +208,7 @@ def plot_loss_curve(log_path, path) -> Path:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def learning_curve(records: Sequence[dict]) -> list[dict]:
@@ -267,12 +267,7 @@ def plot_learning_curve(log_path, path, *, constant_velocity: Optional[dict] = N
             top = ax.secondary_xaxis("top", functions=(lambda s: np.interp(s, steps, secs) / 60,
                                                        lambda m: np.interp(m * 60, secs, steps)))
             top.set_xlabel("training time (min)")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def write_all(workdir, examples: Sequence, log_path, *, multi_agent: bool = True,

@@ -74,8 +74,6 @@ def adaptive_head_recompute(params: dict, f: jax.Array, inter: dict) -> jax.Arra
     """`recompute` for heads laid out like `adapt_jax.model.heads.AdaptiveHead`: sown W1, W2,
     parameters bias1, bias2 (Dense on the hypernetwork's `mlp` output) and norm1:
     out = W2 · ReLU(LN(W1 · f + b1)) + b2."""
-    from adapt_jax.model.heads import AdaptiveHead  # noqa: F401  (the layout this mirrors)
-
     p = params
     w = _residual_mlp(p["mlp"], f)
     b1 = w @ p["bias1"]["kernel"] + p["bias1"]["bias"]

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,9 +46,6 @@ def main(argv=None) -> int:
     wd = Path(args.workdir)
     ev = json.loads((wd / "eval.json").read_text())
     cv = ev["constant_velocity"]
-    import os
-    import time
-
     date = args.date or time.strftime("%Y-%m-%d", time.gmtime((wd / "eval.json").stat().st_mtime))
     out = dict(
         command=args.command, date=date, hardware=f"{cpu_name()}, {os.cpu_count()} cores",

@@ -8,11 +8,10 @@ sends SIGTERM from inside a chosen step.
 """
 from __future__ import annotations
 
-import json
 
 import pytest
 
-from train_driver import Runner, assert_same_params, disk_steps, params_at, steps_of, train_log
+from train_driver import Runner, assert_same_params, disk_steps, metrics_of, params_at, steps_of, train_log
 
 pytestmark = pytest.mark.slow  # a one-process run and two runs of two processes (~2 min)
 
@@ -57,12 +56,3 @@ def test_two_processes_train_like_one_process_with_two_devices_and_stop_together
     # the same metrics; only the runtime block (wall time, processes, resumes) may differ
     assert metrics_of(wd) == metrics_of(ref_dir)
     assert train_log(wd) == train_log(ref_dir)
-
-
-def metrics_of(workdir):
-    """eval.json of `workdir` without its runtime block."""
-    out = json.loads((workdir / "eval.json").read_text())
-    assert set(out["runtime"]) >= {"cpu_kernels", "devices", "microbatches", "steps_per_s", "data_wait_fraction",
-                                   "wall_s", "jax", "commit"}
-    out.pop("runtime")
-    return out

@@ -11,7 +11,6 @@ Checkpointer, orbax, the data iterator, the CLI.
 """
 from __future__ import annotations
 
-import json
 import signal
 
 import jax
@@ -19,7 +18,8 @@ import numpy as np
 import pytest
 
 from adapt_jax.checkpoint import restore_for_inference
-from train_driver import Runner, assert_same_params, disk_steps, params_at, steps_of, temporary_folders, train_log
+from train_driver import (Runner, assert_same_params, disk_steps, metrics_of, params_at, steps_of,
+                          temporary_folders, train_log)
 
 pytestmark = pytest.mark.slow  # seven training processes (1-2 min); still run in CI
 
@@ -117,12 +117,3 @@ def test_disk_full_while_checkpointing_ends_a_real_run_with_one_line(runner):
     assert disk_steps(wd) == [3] and temporary_folders(wd) == []
     variables, _ = restore_for_inference(wd, which="latest")
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables))
-
-
-def metrics_of(workdir):
-    """eval.json of `workdir` without its runtime block."""
-    out = json.loads((workdir / "eval.json").read_text())
-    assert set(out["runtime"]) >= {"cpu_kernels", "devices", "microbatches", "steps_per_s", "data_wait_fraction",
-                                   "wall_s", "jax", "commit"}
-    out.pop("runtime")
-    return out

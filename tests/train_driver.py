@@ -238,3 +238,12 @@ def train_log(workdir: Path) -> list[dict]:
         r.pop("steps_per_s", None)
         r.pop("data_wait_fraction", None)
     return recs
+
+
+def metrics_of(workdir):
+    """eval.json of `workdir` without its runtime block."""
+    out = json.loads((workdir / "eval.json").read_text())
+    assert set(out["runtime"]) >= {"cpu_kernels", "devices", "microbatches", "steps_per_s", "data_wait_fraction",
+                                   "wall_s", "jax", "commit"}
+    out.pop("runtime")
+    return out
