@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import os
@@ -10,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-# Parity tolerances, the same as tests/test_parity_torch.py.
+# Parity tolerances: outputs and loss in float32, as tests/test_parity_torch.py;
+# gradients in float64 (see `compare`).
 TOL_OUTPUT = 1e-4  # max |Δ| of trajectories and logits
 TOL_LOSS = 1e-5  # relative
-TOL_GRAD = 1e-4  # per parameter: max |Δ| / max |g_torch|
+TOL_GRAD = 1e-6  # float64, per parameter: max |Δ| / max |g_torch|
 ZERO_GRAD_KEY = "trajectory_decoder.get_prob.layer2.bias"  # log_softmax is shift-invariant
 
 
@@ -137,8 +139,21 @@ def _synthetic_batch(n: int, seed: int, frame: str):
     return batching.collate(scenes)
 
 
+def _float64(tree):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda a: jnp.asarray(np.asarray(a), jnp.float64)
+                        if np.asarray(a).dtype.kind == "f" else a, tree)
+
+
 def compare(tm, variables, batch, multi_agent: bool) -> dict:
-    """Runs the torch module `tm` and the JAX model on one batch; returns the max differences."""
+    """Runs the torch module `tm` and the JAX model on one batch; returns the max differences.
+
+    Outputs and loss are compared in float32, as both run. Gradients are compared in float64:
+    a max-pool's gradient jumps when its two largest entries swap, and in float32 most
+    batches hold a pair within rounding of each other (a gap of 1e-7 relative or less), so
+    the two implementations may route one entry's gradient to different vectors."""
     import jax
     import torch
 
@@ -148,31 +163,34 @@ def compare(tm, variables, batch, multi_agent: bool) -> dict:
 
     tm = tm.eval()
     tb = batch_to_torch(batch)
-    tm.zero_grad()
-    traj_t, logits_t, _ = tm(tb)
-    loss_t = tm.loss(tb)
-    loss_t.backward()
+    with torch.no_grad():
+        traj_t, logits_t, _ = tm(tb)
+        loss_t = tm.loss(tb)
     traj_j, logits_j = jax.jit(official.apply, static_argnames="multi_agent")(
         variables, batch, multi_agent=multi_agent)
-    loss_j, grads = jax.jit(jax.value_and_grad(official.loss), static_argnames="multi_agent")(
+    loss_j = jax.jit(official.loss, static_argnames="multi_agent")(
         variables["params"], batch, multi_agent=multi_agent)
+    t64 = copy.deepcopy(tm).double()
+    t64.loss({k: v.double() if v.is_floating_point() else v for k, v in tb.items()}).backward()
+    with jax.enable_x64(True):
+        grads = jax.jit(jax.grad(official.loss), static_argnames="multi_agent")(
+            _float64(variables["params"]), _float64(batch), multi_agent=multi_agent)
+        g_jax = {k: np.asarray(v) for k, v in state_dict_from_params(grads, multi_agent=multi_agent).items()}
     mask = np.asarray(batch.agent_mask)
-    g_jax = state_dict_from_params(grads, multi_agent=multi_agent)
     grad_rel, worst = 0.0, ""
-    for name, p in tm.named_parameters():
+    for name, p in t64.named_parameters():
         if p.grad is None or name.endswith("key.bias") or name == ZERO_GRAD_KEY:
             continue
         g = p.grad.numpy()
-        rel = float(np.abs(g_jax[name] - g).max()) / max(float(np.abs(g).max()), 1e-12)
+        rel = float(np.abs(g_jax[name] - g).max()) / max(float(np.abs(g).max()), 1e-300)
         if rel > grad_rel:
             grad_rel, worst = rel, name
-    with torch.no_grad():
-        return dict(
-            trajectories=float(np.abs(traj_t.numpy() - np.asarray(traj_j))[mask].max()),
-            logits=float(np.abs(logits_t.numpy() - np.asarray(logits_j))[mask].max()),
-            loss_torch=float(loss_t), loss_jax=float(loss_j),
-            loss_rel=abs(float(loss_j) - float(loss_t)) / max(abs(float(loss_t)), 1e-12),
-            grad_rel=grad_rel, grad_worst=worst)
+    return dict(
+        trajectories=float(np.abs(traj_t.numpy() - np.asarray(traj_j))[mask].max()),
+        logits=float(np.abs(logits_t.numpy() - np.asarray(logits_j))[mask].max()),
+        loss_torch=float(loss_t), loss_jax=float(loss_j),
+        loss_rel=abs(float(loss_j) - float(loss_t)) / max(abs(float(loss_t)), 1e-12),
+        grad_rel=grad_rel, grad_worst=worst)
 
 
 def cmd_compare_torch(args) -> int:
@@ -219,7 +237,7 @@ def cmd_compare_torch(args) -> int:
     print(f"  logits         max |Δ| = {r['logits']:.3g}   (tolerance {TOL_OUTPUT:g})")
     print(f"  loss           torch {r['loss_torch']:.6f}  jax {r['loss_jax']:.6f}  "
           f"relative |Δ| = {r['loss_rel']:.3g}   (tolerance {TOL_LOSS:g})")
-    print(f"  gradients      max relative |Δ| = {r['grad_rel']:.3g} ({r['grad_worst']})   "
+    print(f"  gradients      max relative |Δ| = {r['grad_rel']:.3g} ({r['grad_worst']}; float64)   "
           f"(tolerance {TOL_GRAD:g})")
     print("MATCH" if ok else "MISMATCH")
     return 0 if ok else 1

@@ -61,7 +61,7 @@ class MultiHeadAttention(nn.Module):
     def _core(self, q, k, v, mask, has_key, deterministic):
         """(..., Q, H, dh), (..., K, H, dh) x 2, (..., Q, K), (..., Q) -> (..., Q, H, dh)."""
         dh = q.shape[-1]
-        scores = jnp.einsum("...qhd,...khd->...hqk", q / jnp.sqrt(jnp.float32(dh)), k)
+        scores = jnp.einsum("...qhd,...khd->...hqk", q / jnp.sqrt(jnp.asarray(dh, q.dtype)), k)
         m = mask[..., None, :, :].astype(scores.dtype)  # (..., 1, Q, K)
         scores = scores + (1.0 - m) * MASK_VALUE
         probs = jax.nn.softmax(scores, axis=-1)
