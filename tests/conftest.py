@@ -40,3 +40,15 @@ def pytest_collection_modifyitems(config, items):
         test = f"{name}::{item.originalname or item.name}"
         if name in SLOW_MODULES or test in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="session")
+def cpu_kernels():
+    """`adapt_jax.kernels`, built once per test session (not at collection); the test is
+    skipped where they cannot run, with the reason."""
+    from adapt_jax import kernels
+
+    reason = kernels.status()
+    if reason is not None:
+        pytest.skip(f"the C++ kernels cannot run here: {reason}")
+    return kernels

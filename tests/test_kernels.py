@@ -17,10 +17,10 @@ from adapt_jax import kernels
 from adapt_jax.loss import adapt_loss
 from adapt_jax.model import ADAPT, ModelConfig, PackBudget
 from adapt_jax.model.attention import MultiHeadAttention
-from adapt_jax.model.mlp import layer_norm_fn
+from adapt_jax.model.ops import layer_norm_fn
 from scenes import random_batch
 
-pytestmark = pytest.mark.skipif(kernels.status() is not None, reason=f"{kernels.status()}")
+pytestmark = pytest.mark.usefixtures("cpu_kernels")
 
 SMALL = ModelConfig(hidden=32, num_heads=2, depth=1, subgraph_depth=2, head="adaptive")
 
@@ -494,3 +494,18 @@ def test_the_build_is_cached_by_content(tmp_path, monkeypatch):
     assert kernels._build(cxx, "layer_norm.cc", ()) == first and first.stat().st_mtime_ns == mtime
     assert kernels._build(cxx, "layer_norm.cc", ("-DUNUSED",)) != first  # other flags, another file
     assert len(list(tmp_path.iterdir())) == 2  # no temporary file left behind
+
+
+def test_calls_under_vmap_run_once_per_element():
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 5, 64))
+    scale, bias = jnp.linspace(0.5, 1.5, 64), jnp.linspace(-0.2, 0.2, 64)
+    w = jax.random.normal(jax.random.PRNGKey(1), (64, 32))
+    _close(jax.vmap(kernels.layer_norm, in_axes=(0, None, None))(x, scale, bias),
+           jnp.stack([kernels.layer_norm(xi, scale, bias) for xi in x]))
+    grad = jax.vmap(jax.grad(lambda x, w: jnp.sum(kernels.matmul(x, w) ** 2), argnums=1), in_axes=(0, None))
+    _close(grad(x, w), jnp.stack([jax.grad(lambda w: jnp.sum((xi @ w) ** 2))(w) for xi in x]))
+
+
+def test_they_turn_themselves_off_on_another_backend(monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert kernels.status.__wrapped__() == "the C++ kernels run on the CPU backend only, not gpu"

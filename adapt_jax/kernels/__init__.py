@@ -2,7 +2,7 @@
 XLA through `jax.ffi` (`model.cpu_kernels=true`):
 
 - `layer_norm`: LayerNorm forward and backward, one pass over the rows each way, the
-  formulas of `adapt_jax.model.mlp.layer_norm_fn`; `layer_norm_relu` with the MLP's ReLU;
+  formulas of `adapt_jax.model.ops.layer_norm_fn`; `layer_norm_relu` with the MLP's ReLU;
 - `attention_core`: scores, additive key mask, softmax, the hashed dropout of
   `adapt_jax.model.dropout` and probabilities times values, forward and backward, per head
   in AVX-512 register tiles of 4 query rows, without storing the (Q, K) probabilities (on
@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from adapt_jax.model.mlp import LN_EPS
+LN_EPS = 1e-5  # the LayerNorm's epsilon: torch's default, as adapt_jax.model.ops.LN_EPS
 
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp-simd", "-std=c++17", "-fPIC", "-w")
 # source -> (its extra compile flags, its XLA FFI handlers). No -ffast-math anywhere: its
@@ -85,6 +85,8 @@ def _cpu_flags() -> set[str]:
 def status() -> Optional[str]:
     """None once the kernels are built and registered with XLA (first call only), else why
     they cannot be used."""
+    if jax.default_backend() != "cpu":
+        return f"the C++ kernels run on the CPU backend only, not {jax.default_backend()}"
     if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
         return f"the C++ kernels need x86-64 Linux, not {platform.system()} {platform.machine()}"
     if not {"avx512f", "avx512bw", "avx512dq", "avx512vl"} <= _cpu_flags():
@@ -137,11 +139,13 @@ def compiler_error(stderr: str) -> str:
 
 
 def _ffi_call(target: str, result, *args, **attrs):
-    """jax.ffi.ffi_call(target, result)(*args, **attrs), once the kernels are registered."""
+    """jax.ffi.ffi_call(target, result)(*args, **attrs), once the kernels are registered.
+    Under `jax.vmap` a call runs once per batch element: the kernels read their weights and
+    reduce over all rows, so a batch axis cannot simply be prepended to their inputs."""
     reason = status()
     if reason is not None:
         raise RuntimeError(f"adapt_jax.kernels: {reason}")
-    return jax.ffi.ffi_call(target, result)(*args, **attrs)
+    return jax.ffi.ffi_call(target, result, vmap_method="sequential")(*args, **attrs)
 
 
 # --------------------------------------------------------------------------- LayerNorm
@@ -165,7 +169,7 @@ def _ln_backward(res, dy):
 
 @jax.custom_vjp
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
-    """`adapt_jax.model.mlp.layer_norm_fn` in C++: x (..., D), scale and bias (D,)."""
+    """`adapt_jax.model.ops.layer_norm_fn` in C++: x (..., D), scale and bias (D,)."""
     return _ln_forward(x, scale, bias)[0]
 
 
@@ -391,19 +395,15 @@ def _get(params, path: str):
 
 
 def polyline_subgraph(params, vectors: jax.Array, mask: jax.Array, hidden: int,
-                      columns: Optional[tuple[int, int]] = None) -> jax.Array:
+                      held: tuple[int, int], row0: int = 0) -> jax.Array:
     """The forward pass of `adapt_jax.model.subgraph.PolylineSubgraph` in one C++ call shared
     with the helper threads: params its parameters (layers_0 ...), vectors (G, S, V, F) and
     mask (G, S, V) the padded polylines of G groups (the call gathers the real vectors), the
-    first layer reading only the columns [start, stop) of F when `columns` is given -> (G, S,
-    hidden), 0 for polylines without vectors; vectors that hold only those columns (F = stop -
-    start, a narrow batch) meet the first layer's rows [start, stop). Not differentiable by
+    first layer reading only the columns held = [lo, hi) of F, which meet its rows from
+    `row0` on -> (G, S, hidden), 0 for polylines without vectors. Not differentiable by
     itself."""
-    from adapt_jax.model.subgraph import held_columns
-
     G, S, V, F = vectors.shape
-    lo, hi = held_columns(F, columns)
-    row0 = columns[0] if columns else 0  # the first layer's row of column lo
+    lo, hi = held
     weights = []  # whole kernels: the call reads their row blocks in place (no slices to wait for)
     for i in range(len(params)):
         layer = params[f"layers_{i}"]

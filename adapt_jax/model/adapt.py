@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS, Batch
+from adapt_jax.model import ops
 from adapt_jax.model.decoder import TrajectoryDecoder
 from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
 from adapt_jax.model.subgraph import Pack, PolylineSubgraph, pack_budget, slot_groups
@@ -42,7 +43,7 @@ class ModelConfig:
     interaction_order: str = "iterative"  # | "sequential"
     subgraphs: str = "dual"  # | "shared": one polyline encoder for agents and lanes
     init: str = "torch"  # U(±1/sqrt(fan_in)) weights and biases as the official model | "flax" (lecun_normal, 0)
-    # LayerNorms, attention cores and dense layers' weight gradients in C++ (adapt_jax.kernels):
+    # LayerNorms, attention cores and dense layers' weight gradients in C++ (adapt_jax.model.ops):
     # the same function, faster on an AVX-512 CPU; needs hidden / num_heads == 16 and g++.
     # None ("auto"): on where they can run (`resolve_cpu_kernels`; the module itself reads
     # None as off)
@@ -168,9 +169,7 @@ def resolve_cpu_kernels(cfg: ModelConfig, *, say: bool = True) -> tuple[ModelCon
     elif jax.default_backend() != "cpu":
         reason = f"they run on the CPU only (the backend is {jax.default_backend()})"
     else:
-        from adapt_jax import kernels
-
-        reason = kernels.status()
+        reason = ops.status()
     if reason is not None and say and not reason.startswith("they need heads"):
         setting = "auto" if auto else "true"
         warnings.warn(f"model.cpu_kernels={setting}: off, {reason}", stacklevel=2)
@@ -178,11 +177,9 @@ def resolve_cpu_kernels(cfg: ModelConfig, *, say: bool = True) -> tuple[ModelCon
 
 
 def kernels_usable() -> bool:
-    """Whether `adapt_jax.kernels` can run here; if not, a warning says why (the model then
+    """Whether the C++ kernels can run here; if not, a warning says why (the model then
     computes the same function in XLA)."""
-    from adapt_jax import kernels
-
-    reason = kernels.status()
+    reason = ops.status()
     if reason is not None:
         warnings.warn(f"model.cpu_kernels: {reason}; running the model without them", stacklevel=2)
     return reason is None

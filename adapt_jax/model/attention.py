@@ -19,6 +19,7 @@ import numpy as np
 
 from adapt_jax.model.dropout import Dropout
 from adapt_jax.model.mlp import MLP, Linear, layer_norm
+from adapt_jax.model.ops import ops_for
 
 MASK_VALUE = -10000.0
 
@@ -27,7 +28,7 @@ class MultiHeadAttention(nn.Module):
     hidden: int = 128
     num_heads: int = 8
     dropout: float = 0.1
-    kernel: bool = False  # the core (scores ... values) and weight gradients in C++ (adapt_jax.kernels)
+    kernel: bool = False  # the core (scores ... values) and weight gradients in C++ (model.cpu_kernels)
 
     @nn.compact
     def __call__(self, q_in: jax.Array, kv_in: jax.Array, mask, deterministic: bool = True) -> jax.Array:
@@ -74,28 +75,27 @@ class MultiHeadAttention(nn.Module):
     def _kernel_core(self, q, k, v, mask, deterministic):
         """`_core` in C++ with the same dropout masks (the key the Dropout module would
         draw); the probabilities are not sown."""
-        from adapt_jax import kernels
         from adapt_jax.model.dropout import hash_seeds
 
         lead, (Q, H, dh), K = q.shape[:-3], q.shape[-3:], k.shape[-3]
         N = int(np.prod(lead, dtype=np.int64))
         train = not deterministic and self.dropout > 0.0
         seeds = hash_seeds(_DropoutKey(name="dropout")()) if train else jnp.zeros((2,), jnp.uint32)
-        ctx = kernels.attention_core(q.reshape(N, Q, H, dh), k.reshape(N, K, H, dh), v.reshape(N, K, H, dh),
-                                     jnp.broadcast_to(mask, (*lead, Q, K)).reshape(N, Q, K), seeds,
-                                     float(self.dropout), train)
+        ctx = ops_for(True).attention_core(q.reshape(N, Q, H, dh), k.reshape(N, K, H, dh), v.reshape(N, K, H, dh),
+                                           jnp.broadcast_to(mask, (*lead, Q, K)).reshape(N, Q, K), seeds,
+                                           float(self.dropout), train)
         return ctx.reshape(*lead, Q, H, dh)
 
     def _ragged_core(self, q, k, v, q_rows, k_rows, deterministic):
         """`_kernel_core` on packed rows, (G, nQ, H, dh), (G, nK, H, dh) x 2 -> (G, nQ, H, dh),
         with the dropout masks of the padded call."""
-        from adapt_jax import kernels
         from adapt_jax.model.dropout import hash_seeds
 
         train = not deterministic and self.dropout > 0.0
         seeds = hash_seeds(_DropoutKey(name="dropout")()) if train else jnp.zeros((2,), jnp.uint32)
-        return kernels.ragged_attention_core(q, k, v, q_rows.scene, k_rows.scene, q_rows.slot, k_rows.slot, seeds,
-                                             q_rows.scenes, q_rows.pad, k_rows.pad, float(self.dropout), train)
+        return ops_for(True).ragged_attention_core(q, k, v, q_rows.scene, k_rows.scene, q_rows.slot, k_rows.slot,
+                                                   seeds, q_rows.scenes, q_rows.pad, k_rows.pad, float(self.dropout),
+                                                   train)
 
 
 class _DropoutKey(nn.Module):
@@ -129,7 +129,7 @@ class AttentionBlock(nn.Module):
 
 
 # Inference on packed rows (model.cpu_kernels, no dropout): the whole block in one C++ call
-# (`kernels.attention_block`), differentiated through the block's own flax path.
+# (`ops.attention_block`), differentiated through the block's own flax path.
 def _unfused_block(static, params, query, key_value, q_scene, q_slot, k_scene, k_slot):
     from adapt_jax.model.interaction import PackedRows
 
@@ -141,9 +141,7 @@ def _unfused_block(static, params, query, key_value, q_scene, q_slot, k_scene, k
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _fused_block(static, params, query, key_value, q_scene, q_slot, k_scene, k_slot):
-    from adapt_jax import kernels
-
-    return kernels.attention_block(params, query, key_value, q_scene, k_scene, static[2])
+    return ops_for(True).attention_block(params, query, key_value, q_scene, k_scene, static[2])
 
 
 def _fused_block_fwd(static, params, *args):

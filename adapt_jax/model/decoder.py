@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from adapt_jax.model.heads import AdaptiveHead, StaticHead
 from adapt_jax.model.mlp import MLP
+from adapt_jax.model.ops import ops_for
 
 
 class TrajectoryDecoder(nn.Module):
@@ -35,7 +36,7 @@ class TrajectoryDecoder(nn.Module):
         """agent_features (..., A, D), meta (..., A, 5) ->
         trajectories (..., A, K, T, 2), logits (..., A, K), raw endpoints (..., A, K, 2); with
         `mask` (..., A), 0 for the agents it leaves out. `inference` with `kernels` on rows (G,
-        n, D), packed or padded: the forward pass in one C++ call (`kernels.trajectory_decoder`),
+        n, D), packed or padded: the forward pass in one C++ call (`ops.trajectory_decoder`),
         which decodes only the rows of `mask`."""
         K, T = self.num_modes, self.num_future
         if (inference and self.kernels and self.fused and self.refinement and agent_features.ndim == 3
@@ -71,9 +72,7 @@ class TrajectoryDecoder(nn.Module):
 # module's own path.
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _fused_decoder(static, params, agents, meta, mask):
-    from adapt_jax import kernels
-
-    return kernels.trajectory_decoder(params, agents, meta, static[1], static[2], mask)
+    return ops_for(True).trajectory_decoder(params, agents, meta, static[1], static[2], mask)
 
 
 def _fused_decoder_fwd(static, params, agents, meta, mask):

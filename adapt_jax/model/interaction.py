@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_jax.model.attention import AttentionBlock
+from adapt_jax.model.ops import ops_for
 from adapt_jax.model.subgraph import check_budget
 
 ORDER = ("LA", "LL", "AL", "AA")
@@ -82,7 +83,7 @@ class InteractionModule(nn.Module):
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 
     def fuses(self, deterministic: bool) -> bool:
-        """Whether a call runs all blocks in one C++ call (`kernels.interaction`)."""
+        """Whether a call runs all blocks in one C++ call (`ops.interaction`)."""
         return (self.kernels and self.fused and deterministic and self.order == "iterative"
                 and self.depth <= 3 and not self.is_initializing())  # the call's 1 + 4 depth phases (dense.h: Team)
 
@@ -92,7 +93,7 @@ class InteractionModule(nn.Module):
         (with `kernels`) packed rows agents (G, nA, D), lanes (G, nL, D) with their
         `PackedRows` in place of the masks. `pack_in_kernel` (padded (B, A, D), (B, L, D) and
         their masks, where `fuses`): the C++ call packs the real rows itself
-        (`kernels.interaction_padded`), and the padded slots come out 0."""
+        (`ops.interaction_padded`), and the padded slots come out 0."""
         if pack_in_kernel and self.fuses(deterministic) and not isinstance(agent_mask, PackedRows):
             static = (self.hidden, self.num_heads, self.depth)
             return _fused_interaction_padded(static, self.variables["params"], agents, lanes, agent_mask, lane_mask)
@@ -135,14 +136,12 @@ class InteractionModule(nn.Module):
 
 
 # Inference on packed rows (model.cpu_kernels, no dropout, the iterative order): all blocks
-# in one C++ call (`kernels.interaction`), differentiated through the blocks one by one.
+# in one C++ call (`ops.interaction`), differentiated through the blocks one by one.
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _fused_interaction(static, params, agents, lanes, a_scene, a_slot, l_scene, l_slot):
-    from adapt_jax import kernels
-
     depth, scenes = static[2], static[3]
     blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
-    return kernels.interaction(blocks, agents, lanes, a_scene, l_scene, scenes)
+    return ops_for(True).interaction(blocks, agents, lanes, a_scene, l_scene, scenes)
 
 
 def _fused_interaction_fwd(static, params, *args):
@@ -161,15 +160,13 @@ def _fused_interaction_bwd(static, res, g):
 _fused_interaction.defvjp(_fused_interaction_fwd, _fused_interaction_bwd)
 
 
-# The same on padded rows, packed inside the C++ call (`kernels.interaction_padded`); the padded
+# The same on padded rows, packed inside the C++ call (`ops.interaction_padded`); the padded
 # slots come out 0, so their cotangents are dropped before the padded flax path.
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _fused_interaction_padded(static, params, agents, lanes, agent_mask, lane_mask):
-    from adapt_jax import kernels
-
     depth = static[2]
     blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
-    return kernels.interaction_padded(blocks, agents, lanes, agent_mask, lane_mask)
+    return ops_for(True).interaction_padded(blocks, agents, lanes, agent_mask, lane_mask)
 
 
 def _fused_interaction_padded_fwd(static, params, *args):

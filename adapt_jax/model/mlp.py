@@ -21,8 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-LN_EPS = 1e-5  # torch's LayerNorm default
-
+from adapt_jax.model.ops import ops_for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,39 +58,11 @@ Part = Union[jax.Array, Gathered, Slab]
 Parts = Union[Part, Sequence[Part]]
 
 
-@jax.custom_vjp
-def layer_norm_fn(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
-    """LayerNorm over the last axis, (..., D) with scale, bias (D,); torch's two-pass
-    variance E[(x - mean)^2] and eps, in flax's rounding order ((x - mean) * (rstd * scale))."""
-    return _ln_forward(x, scale, bias)[0]
-
-
-def _ln_forward(x, scale, bias):
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    xc = x - mean
-    rstd = jax.lax.rsqrt(jnp.mean(xc * xc, axis=-1, keepdims=True) + LN_EPS)
-    return xc * (rstd * scale) + bias, (xc * rstd, rstd, scale)
-
-
-def _ln_bwd(res, dy):
-    # One pass over dy instead of autodiff's chain through mean and variance:
-    # dx = rstd * (g - mean(g) - x̂ * mean(g * x̂)), g = dy * scale.
-    xhat, rstd, scale = res
-    g = dy * scale
-    dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True)
-                 - xhat * jnp.mean(g * xhat, axis=-1, keepdims=True))
-    lead = tuple(range(dy.ndim - 1))
-    return dx, jnp.sum(dy * xhat, axis=lead), jnp.sum(dy, axis=lead)
-
-
-layer_norm_fn.defvjp(_ln_forward, _ln_bwd)
-
-
 class LayerNorm(nn.Module):
     """nn.LayerNorm(epsilon=1e-5, use_fast_variance=False) with the same parameters
     ("scale" ones, "bias" zeros) and a hand-fused backward pass (about 10 XLA passes
     over the activations become 3; see docs/performance.md). `kernel`: the C++ LayerNorm
-    of `adapt_jax.kernels` instead (model.cpu_kernels)."""
+    instead (model.cpu_kernels)."""
 
     kernel: bool = False
     relu: bool = False  # relu(LayerNorm(x)), one C++ pass with `kernel`
@@ -101,12 +72,8 @@ class LayerNorm(nn.Module):
         d = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones_init(), (d,))
         bias = self.param("bias", nn.initializers.zeros_init(), (d,))
-        if self.kernel:
-            from adapt_jax import kernels
-
-            return (kernels.layer_norm_relu if self.relu else kernels.layer_norm)(x, scale, bias)
-        y = layer_norm_fn(x, scale, bias)
-        return nn.relu(y) if self.relu else y
+        ops = ops_for(self.kernel)
+        return (ops.layer_norm_relu if self.relu else ops.layer_norm)(x, scale, bias)
 
 
 def layer_norm(name: Optional[str] = None, kernel: bool = False, relu: bool = False) -> LayerNorm:
@@ -123,7 +90,7 @@ def _width(p: Part) -> int:
 
 class Linear(nn.Module):
     """nn.Dense (same parameters and init) applied to concat(parts) without building it.
-    `kernel_grad`: the weight gradient in C++ (`adapt_jax.kernels.matmul`, model.cpu_kernels)."""
+    `kernel_grad`: the weight gradient in C++ (model.cpu_kernels)."""
 
     features: int
     use_bias: bool = True
@@ -135,10 +102,7 @@ class Linear(nn.Module):
         d_in = sum(_width(p) for p in parts)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (d_in, self.features))
         out = self.param("bias", nn.initializers.zeros_init(), (self.features,)) if self.use_bias else None
-        if self.kernel_grad:
-            from adapt_jax.kernels import matmul
-        else:
-            matmul = jnp.matmul
+        matmul = ops_for(self.kernel_grad).matmul
         start = 0
         for p in parts:
             k = kernel[start:start + _width(p)]

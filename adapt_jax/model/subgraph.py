@@ -31,6 +31,7 @@ import numpy as np
 
 from adapt_jax.batch import VECTOR_WIDTH
 from adapt_jax.model.mlp import MLP, Gathered, Slab
+from adapt_jax.model.ops import ops_for
 
 Pack = tuple[int, int]  # (groups G, vector slots n per group)
 
@@ -122,7 +123,7 @@ class PolylineSubgraph(nn.Module):
         `columns` [start, stop): the only columns of the 128-wide layout that may be nonzero;
         the first layer reads just those (model.input_columns), from 128-wide vectors or from
         vectors that hold only them (F = stop - start). `inference` with `kernels` and a pack:
-        the forward pass in one C++ call (`kernels.polyline_subgraph`)."""
+        the forward pass in one C++ call (`ops.polyline_subgraph`)."""
         if (pack is not None and inference and self.kernels and self.fused and not self.is_initializing()
                 and self.hidden % 32 == 0):
             return _fused_subgraph((self.hidden, self.depth, *pack, columns), self.variables["params"], vectors, mask)
@@ -141,12 +142,7 @@ class PolylineSubgraph(nn.Module):
         x, seg, S = _pack_vectors(vectors, mask, G, n, columns)
 
         def seg_max(h):  # (G, n, D) -> (G, S + 1, D)
-            if self.kernels and h.shape[-1] % 16 == 0:
-                from adapt_jax import kernels
-
-                return kernels.segment_max(h, seg, S + 1)
-            return jax.vmap(lambda h, s: jax.ops.segment_max(h, s, num_segments=S + 1,
-                                                             indices_are_sorted=True))(h, seg)
+            return ops_for(self.kernels).segment_max(h, seg, S + 1)
 
         parts = (Slab(x, columns[0], VECTOR_WIDTH) if columns else x,)
         for layer in self.layers:
@@ -179,12 +175,10 @@ def _pack_vectors(vectors, mask, G: int, n: int, columns):
 # the module's own packed path.
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _fused_subgraph(static, params, vectors, mask):
-    from adapt_jax import kernels
-
     hidden, _, G, _, columns = static
     *_, V, F = vectors.shape
-    out = kernels.polyline_subgraph(params, vectors.reshape(G, -1, V, F), mask.reshape(G, -1, V), hidden,
-                                    columns)  # (G, S, hidden)
+    out = ops_for(True).polyline_subgraph(params, vectors.reshape(G, -1, V, F), mask.reshape(G, -1, V), hidden,
+                                          held_columns(F, columns), columns[0] if columns else 0)  # (G, S, hidden)
     return out.reshape(*vectors.shape[:-2], hidden)
 
 
