@@ -403,9 +403,17 @@ def _one_line(e: BaseException) -> str:
 
 
 def _benchmark(argv: Sequence[str]) -> int:
-    from adapt_jax import benchmark
+    """benchmark/speed.py of the checkout this package runs from (tooling, not in the wheel)."""
+    import importlib.util
 
-    return int(benchmark.main(list(argv)) or 0)
+    script = Path(__file__).resolve().parents[1] / "benchmark" / "speed.py"
+    if not script.is_file():
+        raise UsageError("the benchmark runs from a checkout of adapt-jax (benchmark/speed.py); "
+                         "this installation has none")
+    spec = importlib.util.spec_from_file_location("adapt_benchmark", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return int(module.main(list(argv)) or 0)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -422,8 +430,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         reexec_with_malloc_tuning()
         set_host_devices()
     raw = list(sys.argv[1:] if argv is None else argv)
-    if raw[:1] == ["benchmark"]:  # its own parser (scripts/benchmark.py takes the same options)
-        code = _benchmark(raw[1:])
+    if raw[:1] == ["benchmark"]:  # its own parser (benchmark/speed.py)
+        try:
+            code = _benchmark(raw[1:])
+        except UsageError as e:
+            print(f"{PROG}: error: {e}", file=sys.stderr)
+            code = 2
         if argv is None:
             sys.exit(code)
         return code

@@ -45,3 +45,12 @@ def random_batch(rng: np.random.Generator, sizes, *, pad=(0, 0, 0, 0), Va=None, 
     d["agent_mask"] = d["agent_vector_mask"].any(-1)
     d["lane_mask"] = d["lane_vector_mask"].any(-1)
     return Batch(**d)
+
+
+def synthetic_scene_dicts(n: int, seed: int, agents: tuple[int, int] = (3, 6)) -> list[dict]:
+    """`n` scenes of `adapt_jax.data.synthetic` (agent frame) as official preprocessed dicts."""
+    from adapt_jax import data
+    from adapt_jax.interop import official
+
+    scenes = data.load("synthetic", num_scenes=n, seed=seed, min_agents=agents[0], max_agents=agents[1])
+    return [official.scene_dict(data.vectorize(s)) for s in scenes]

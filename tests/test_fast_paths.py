@@ -12,7 +12,7 @@ from adapt_jax.model.adapt import PackedStep
 from adapt_jax.model.dropout import Dropout, dropout, hash_bits
 from adapt_jax.model.mlp import LayerNorm
 from adapt_jax.model.subgraph import PolylineSubgraph, pack_budget, round_up_budget
-from scenes import random_batch
+from scenes import random_batch, synthetic_scene_dicts
 
 
 # ------------------------------------------------------------------ LayerNorm
@@ -201,10 +201,9 @@ def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
     # Batch.narrowed / official.collate(narrow=True): only the official columns, the same
     # function for a model with input_columns="official" (packed: loss and gradients; dense
     # and packed: the outputs)
-    from adapt_jax.benchmark import argoverse_like_scenes
     from adapt_jax.interop import official
 
-    scenes = argoverse_like_scenes(np.random.default_rng(5), 3, (3, 6), (5, 12))
+    scenes = synthetic_scene_dicts(3, seed=5)
     wide = official.collate(scenes)
     narrow = official.collate(scenes, narrow=True)
     assert narrow.narrow and not wide.narrow
@@ -234,9 +233,9 @@ def test_a_narrow_batch_gives_the_wide_batchs_outputs_and_gradients():
 
 def test_official_input_columns_read_only_the_filled_columns_and_compute_the_same_function():
     from adapt_jax.batch import OFFICIAL_AGENT_COLUMNS, OFFICIAL_LANE_COLUMNS
-    from adapt_jax.benchmark import argoverse_like_scenes, make_batch
+    from adapt_jax.interop import official
 
-    batch = make_batch(argoverse_like_scenes(np.random.default_rng(4), 4, (3, 6), (5, 12)))
+    batch = official.collate(synthetic_scene_dicts(4, seed=4))
     for vectors, (lo, hi) in ((batch.agent_vectors, OFFICIAL_AGENT_COLUMNS), (batch.lane_vectors, OFFICIAL_LANE_COLUMNS)):
         v = np.asarray(vectors)
         assert not np.any(v[..., :lo]) and not np.any(v[..., hi:])  # the layout leaves them 0

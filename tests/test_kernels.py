@@ -18,7 +18,7 @@ from adapt_jax.loss import adapt_loss
 from adapt_jax.model import ADAPT, ModelConfig, PackBudget
 from adapt_jax.model.attention import MultiHeadAttention
 from adapt_jax.model.ops import layer_norm_fn
-from scenes import random_batch
+from scenes import random_batch, synthetic_scene_dicts
 
 pytestmark = pytest.mark.usefixtures("cpu_kernels")
 
@@ -456,10 +456,9 @@ def test_fused_decoder_matches_the_flax_decoder(head, hidden):
 def test_fused_model_reads_a_narrow_batch_as_the_wide_one():
     # the fused subgraphs read a narrow batch's columns against the first layer's rows of the
     # official columns (row0), the whole inference forward equal to the wide batch's
-    from adapt_jax.benchmark import argoverse_like_scenes
     from adapt_jax.interop import official
 
-    scenes = argoverse_like_scenes(np.random.default_rng(6), 2, (3, 6), (5, 12))
+    scenes = synthetic_scene_dicts(2, seed=6)
     wide, narrow = (official.collate(scenes, narrow=n) for n in (False, True))
     model = ADAPT(dataclasses.replace(SMALL, cpu_kernels=True, input_columns="official"))
     variables = jax.jit(model.init)(jax.random.PRNGKey(0), wide)

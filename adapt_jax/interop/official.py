@@ -159,6 +159,16 @@ def preprocess(raw: dict) -> dict:
     )
 
 
+def scene_dict(vs) -> dict:
+    """A `VectorizedScene` as a preprocessed dict: its agents' and lanes' real vectors
+    (agent_data, lane_data), meta_info, labels, label_is_valid, consider (scored agents)."""
+    return dict(
+        agent_data=[vs.agent_vectors[i, vs.agent_vector_mask[i]] for i in range(vs.num_agents)],
+        lane_data=[vs.lane_vectors[j, vs.lane_vector_mask[j]] for j in range(vs.num_lanes)],
+        meta_info=vs.meta, labels=vs.targets, label_is_valid=vs.target_valid,
+        consider=np.flatnonzero(vs.scored))
+
+
 def collate(scenes: Sequence[dict], *, pad_to: dict | None = None, narrow: bool = False) -> Batch:
     """Preprocessed dicts -> padded numpy `Batch` (to the batch maximum, or `pad_to`
     sizes A, Va, L, Vl where given); `narrow`: only the official columns of the vectors

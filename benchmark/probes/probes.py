@@ -31,12 +31,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parents[2])]  # speed, adapt_jax
 OUT = Path(os.environ.get("PROBE_DIR", "/tmp/adapt_probes"))
 PAD = dict(A=40, Va=19, L=200, Vl=9)
 
 
 def _median_ms(call, n: int, warmup: int) -> float:
-    from adapt_jax.benchmark import measure
+    from speed import measure
 
     return measure(call, n, warmup)["median_s"] * 1e3
 
@@ -44,7 +45,7 @@ def _median_ms(call, n: int, warmup: int) -> float:
 def _system(multi_process: bool = False, cpu_kernels: bool = False):
     import jax
 
-    from adapt_jax import benchmark as bm
+    import speed as bm
     from adapt_jax.train import batch_putter, make_mesh
 
     variables, _ = bm.initial_weights(True, 0, False)

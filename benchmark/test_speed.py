@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adapt_jax import benchmark as bm
+import speed as bm  # benchmark/speed.py (pytest puts this folder on sys.path)
 
 OFFICIAL = os.environ.get("ADAPT_OFFICIAL_REPO")
 REPO = Path(__file__).resolve().parents[1]
@@ -91,7 +91,7 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
         argv += ["--official-repo", OFFICIAL]
     # a fresh process, so that the benchmark starts JAX with its 2 CPU devices
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "benchmark.py"), *argv], cwd=REPO,
+    proc = subprocess.run([sys.executable, str(REPO / "benchmark" / "speed.py"), *argv], cwd=REPO,
                           env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| measurement" in proc.stdout

@@ -1,9 +1,9 @@
 """Side-by-side speed benchmark: the JAX model, the project's torch reference and (with
 `--official-repo`) the authors' PyTorch code, on the same inputs and the same weights.
 
-    python scripts/benchmark.py --official-repo /tmp/official_adapt --out benchmark/report.json
-    python scripts/benchmark.py --quick --out /tmp/report.json      # CI smoke run (< 60 s)
-    python scripts/benchmark.py --only profile                       # where the JAX time goes
+    python benchmark/speed.py --official-repo /tmp/official_adapt --out benchmark/report.json
+    python benchmark/speed.py --quick --out /tmp/report.json      # CI smoke run (< 60 s)
+    python benchmark/speed.py --only profile                       # where the JAX time goes
 
 Measured in one process (so every ratio compares numbers taken under the same load):
   train     forward + backward + Adam steps at batch 64 and 16 (JAX: the project's jitted
@@ -53,6 +53,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from adapt_jax.batch import NUM_FUTURE, VECTOR_WIDTH, Batch
+from adapt_jax.interop import official
 
 SceneDict = dict  # official.preprocess layout: agent_data, lane_data, meta_info, labels, ...
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -129,15 +130,6 @@ def argoverse_like_scenes(rng: np.random.Generator, n: int, agents: tuple[int, i
                                  int(rng.integers(lanes[0], lanes[1] + 1))) for _ in range(n)]
 
 
-def scene_dict_from_vectorized(vs: Any) -> SceneDict:
-    """A `VectorizedScene` (prefix vector masks) -> the per-scene lists of SceneDict."""
-    return dict(
-        agent_data=[vs.agent_vectors[i, vs.agent_vector_mask[i]] for i in range(vs.num_agents)],
-        lane_data=[vs.lane_vectors[j, vs.lane_vector_mask[j]] for j in range(vs.num_lanes)],
-        meta_info=vs.meta, labels=vs.targets, label_is_valid=vs.target_valid,
-        consider=np.flatnonzero(vs.scored))
-
-
 def interaction_cases(root: Path, n: int) -> list[Any]:
     """Up to `n` vectorized INTERACTION cases (scene frame), taken round-robin over the
     scenario folders so that every recorded scenario contributes; cases without a lane or
@@ -173,8 +165,6 @@ def pad_budget(scenes: Sequence[SceneDict]) -> dict[str, int]:
 
 
 def make_batch(scenes: Sequence[SceneDict], pad_to: Optional[dict[str, int]] = None) -> Batch:
-    from adapt_jax.interop import official
-
     return official.collate(scenes, pad_to=pad_to)
 
 
@@ -1365,7 +1355,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     pad = dict(A=plan.agents[1], Va=19, L=plan.lanes[1], Vl=9)  # the workload's bound
     inter_cases = _interaction_cases(plan, args.data_dir) if "interaction" in sections else None
     if plan.common_pad and isinstance(inter_cases, list):
-        pad = _max_pad(pad, pad_budget([scene_dict_from_vectorized(vs) for vs in inter_cases]))
+        pad = _max_pad(pad, pad_budget([official.scene_dict(vs) for vs in inter_cases]))
     all_scenes = [s for sets in train_sets.values() for group in sets for s in group]
     predict_scenes = train_sets[plan.train_batches[0]][0][:plan.predict_batch]
 
@@ -1480,7 +1470,7 @@ def _interaction_batch(cases: list[Any], pad: Optional[dict[str, int]]) -> tuple
     batch maximum, or to `pad`)."""
     from adapt_jax import data
 
-    scenes = [scene_dict_from_vectorized(vs) for vs in cases]
+    scenes = [official.scene_dict(vs) for vs in cases]
     if pad is None:
         return scenes, data.collate(cases)
     spec = data.BucketSpec(agents=(pad["A"],), lanes=(pad["L"],), agent_vectors=(pad["Va"],),
@@ -1508,4 +1498,8 @@ def _interaction(runner: Runner, plan: Plan, cases: list[Any] | str,
 
 
 if __name__ == "__main__":
+    sys.path.insert(0, str(REPO_ROOT))  # a checkout without an install
+    from adapt_jax.runtime import reexec_with_malloc_tuning
+
+    reexec_with_malloc_tuning()
     raise SystemExit(main())
