@@ -53,3 +53,13 @@ def test_print_config_prints_the_resolved_config(capsys):
     assert main(["train", "--print-config", "--set", "train.num_steps=7"]) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["train"]["num_steps"] == 7 and set(cfg) == {"model", "data", "train"}
+
+
+def test_benchmark_outside_a_checkout_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    from adapt_jax import cli
+
+    monkeypatch.setattr(cli, "__file__", str(tmp_path / "site-packages" / "adapt_jax" / "cli.py"))
+    assert main(["benchmark", "--quick"]) == 2
+    err = capsys.readouterr().err
+    assert "the benchmark runs from a checkout of adapt-jax (benchmark/speed.py)" in err
+    assert err.count("\n") == 1 and "Traceback" not in err
