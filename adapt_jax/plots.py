@@ -227,6 +227,15 @@ def learning_curve(records: Sequence[dict]) -> list[dict]:
     return out
 
 
+def _interp_linear(x, xp, fp):
+    """np.interp, extended past both ends along the first and last segments (not clamped:
+    an axis' ticks beyond the data keep their places)."""
+    x = np.asarray(x, np.float64)
+    y = np.interp(x, xp, fp)
+    lo, hi = (fp[1] - fp[0]) / (xp[1] - xp[0]), (fp[-1] - fp[-2]) / (xp[-1] - xp[-2])
+    return np.where(x < xp[0], fp[0] + (x - xp[0]) * lo, np.where(x > xp[-1], fp[-1] + (x - xp[-1]) * hi, y))
+
+
 def plot_learning_curve(log_path, path, *, constant_velocity: Optional[dict] = None,
                         paper: Optional[dict] = None) -> Path:
     """Validation minADE_6, minFDE_6 and miss rates against step (bottom axis) and wall
@@ -264,8 +273,8 @@ def plot_learning_curve(log_path, path, *, constant_velocity: Optional[dict] = N
         times = [(r["step"], r["time_s"]) for r in rows + final if r.get("time_s") is not None]
         if len(times) >= 2:
             steps, secs = np.array(times, np.float64).T
-            top = ax.secondary_xaxis("top", functions=(lambda s: np.interp(s, steps, secs) / 60,
-                                                       lambda m: np.interp(m * 60, secs, steps)))
+            top = ax.secondary_xaxis("top", functions=(lambda s: _interp_linear(s, steps, secs) / 60,
+                                                       lambda m: _interp_linear(m * 60, secs, steps)))
             top.set_xlabel("training time (min)")
     return _save(fig, path, dpi=110)
 
