@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-DATA_DIR = Path(os.environ.get("ADAPT_DATA_DIR", REPO.parent / "shared" / "data"))
+DATA_DIR = Path(os.environ.get("ADAPT_DATA_DIR", REPO.parent / "shared" / "data")).resolve()  # the test changes folders
 
 
 def _block(heading: str) -> str:
