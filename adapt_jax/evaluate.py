@@ -21,6 +21,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from adapt_jax.batch import Batch
 from adapt_jax.data.vectorize import A_PRE_X, A_TIME, A_X
+from adapt_jax import inference
 from adapt_jax.loss import adapt_loss, loss_mask, scored_mask
 from adapt_jax.metrics import Accumulator, constant_velocity, joint_metrics_np
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
@@ -124,10 +125,12 @@ def make_eval_step(model: ADAPT, multi_agent: bool, mesh: Optional[Mesh] = None,
     """Jitted (variables, batch) -> dict(loss, n, trajectories (B, A, K, T, 2), probs (B, A, K)).
     With a mesh the batch is sharded on its leading axis, the variables are replicated and so
     are the outputs (every process of a multi-host run can read the whole batch's).
-    `pack_vectors`: see `adapt_jax.train.make_train_step`."""
+    `pack_vectors`: see `adapt_jax.train.make_train_step` (the fused inference passes of
+    `adapt_jax.inference` need no pack)."""
+    pack_vectors = pack_vectors and inference.uses_pack(model.config)
 
     def step(variables, batch: Batch, pack: Optional[PackBudget]):
-        out = model.apply(variables, batch, deterministic=True, pack=pack)
+        out = inference.forward(model, variables, batch, pack)
         loss, terms = adapt_loss(out, batch, multi_agent)
         n = loss_mask(batch, multi_agent).sum()  # the loss's weight in the mean over batches
         probs = jax.nn.softmax(out.logits / PROB_TEMPERATURE, axis=-1)
@@ -144,9 +147,10 @@ def make_predict_step(model: ADAPT, mesh: Optional[Mesh] = None, pack_vectors: b
     """Jitted (variables, batch) -> (trajectories (B, A, K, T, 2), probs (B, A, K)); needs
     no ground truth (batches of scenes without a future work). `mesh`: as in
     `make_eval_step`."""
+    pack_vectors = pack_vectors and inference.uses_pack(model.config)
 
     def step(variables, batch: Batch, pack: Optional[PackBudget]):
-        out = model.apply(variables, batch, deterministic=True, pack=pack)
+        out = inference.forward(model, variables, batch, pack)
         return out.trajectories, jax.nn.softmax(out.logits / PROB_TEMPERATURE, axis=-1)
 
     if mesh is None:

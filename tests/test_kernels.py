@@ -1,9 +1,10 @@
 """The C++ kernels (adapt_jax.kernels, `model.cpu_kernels`) compute the flax code's functions:
-LayerNorm, the attention core with its hashed dropout, the subgraph's segment max, the fused
-inference attention block, interaction, polyline subgraph and trajectory decoder, and the
-whole model (also on narrow batches), values and gradients. Tolerances: float32 rounding of different summation orders (the kernels sum
-rows in SIMD lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its
-gradients 1e-4 of the largest, as the torch parity tests."""
+LayerNorm, the attention core with its hashed dropout, the subgraph's segment max and the
+whole model, values and gradients; and the fused inference passes (polyline subgraph,
+interaction, trajectory decoder, adapt_jax.inference, also on narrow batches), values.
+Tolerances: float32 rounding of different summation orders (the kernels sum rows in SIMD
+lanes), 1e-5 of each tensor's scale; the model's loss 1e-5 relative and its gradients 1e-4
+of the largest, as the torch parity tests."""
 from __future__ import annotations
 
 import dataclasses
@@ -219,179 +220,63 @@ def test_segment_max_kernel_matches_jax_segment_max_with_its_ties(D):
     np.testing.assert_array_equal(np.asarray(kernels.segment_max(bad, jnp.asarray(seg), S + 1)), np.asarray(want(bad)))
 
 
-def _rows(counts: np.ndarray, n: int) -> np.ndarray:
-    """(G, S) real rows per scene -> (G, n) int32 scene ids of packed rows (S for unused)."""
-    G, S = counts.shape
-    return np.stack([np.concatenate([np.repeat(np.arange(S), c), np.full(n - c.sum(), S)])
-                     for c in counts]).astype(np.int32)
+# --------------------------------------------------------------------------- fused inference
 
 
-# 2 groups of 3 scenes: a scene without keys, one without queries, unused rows at the end.
-# "few": 41 query rows (chunks off the 4-row tiles), 23 keys (off 16); "many": 320 query rows
-# in chunks of up to 128 (kChunkRows), whose runs of a scene take the 16-query path
-# (attend16) for each 16 rows, runs and chunks off 16, keys off its 8-key steps.
-ROW_LAYOUTS = {"few": (np.array([[9, 20, 7], [15, 0, 12]]), np.array([[8, 0, 11], [5, 9, 4]]), 41, 23),
-               "many": (np.array([[150, 9, 140], [0, 300, 17]]), np.array([[37, 3, 150], [5, 0, 64]]), 320, 200)}
+def _perturbed(params, rng):
+    """Init parameters plus noise, so that LayerNorm scales and biases are not 1 and 0."""
+    return jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
 
 
-@pytest.mark.parametrize("hidden, heads, layout", [(128, 8, "few"), (32, 2, "few"), (128, 8, "many")])
-def test_fused_attention_block_matches_the_flax_block(hidden, heads, layout):
-    from adapt_jax.model.attention import AttentionBlock
-    from adapt_jax.model.interaction import PackedRows
-
-    rng = np.random.default_rng(6)
-    qc, kc, nq, nk = ROW_LAYOUTS[layout]
-    q_scene, k_scene = _rows(qc, nq), _rows(kc, nk)
-    slot = lambda ids: jnp.asarray(np.tile(np.arange(ids.shape[1], dtype=np.int32), (2, 1)))  # noqa: E731
-    rows = (PackedRows(jnp.asarray(q_scene), slot(q_scene), 3, nq), PackedRows(jnp.asarray(k_scene), slot(k_scene), 3, nk))
-    x = jnp.asarray(rng.standard_normal((2, nq, hidden)), jnp.float32)
-    kv = jnp.asarray(rng.standard_normal((2, nk, hidden)), jnp.float32)
-    fused, plain = (AttentionBlock(hidden, heads, 0.1, kernels=True, fused=f) for f in (True, False))
-    params = plain.init(jax.random.PRNGKey(0), x, kv, rows)["params"]
-    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
-    g = jnp.asarray(rng.standard_normal(x.shape), jnp.float32)
-
-    def value_and_grads(module):
-        def loss(params, x, kv):
-            out = module.apply({"params": params}, x, kv, rows, True)
-            return (out * g).sum(), out
-
-        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, x, kv)
-
-    (_, out), grads = value_and_grads(fused)
-    (_, out0), grads0 = value_and_grads(plain)
-    assert float(jnp.abs(out0).max()) > 0.5
-    _close(out, out0)
-    _close(grads, grads0)  # the fused forward's gradient is the flax path's
-    np.testing.assert_array_equal(np.isfinite(np.asarray(out)), True)
+def _real_slots(rng, counts, pad: int) -> jnp.ndarray:
+    """(B,) real slots per scene -> (B, pad) bool with the real ones at random slots (holes)."""
+    mask = np.zeros((len(counts), pad), bool)
+    for b, c in enumerate(counts):
+        mask[b, rng.choice(pad, c, replace=False)] = True
+    return jnp.asarray(mask)
 
 
-@pytest.mark.parametrize("depth", [1, 3])
-def test_fused_interaction_matches_the_blocks_one_by_one(depth):
-    # the whole iterative schedule in one call (each block's keys projected by the chunks of
-    # the block before it) against its blocks as separate fused calls (whose gradients are the
-    # flax blocks', test above), values and gradients. 2 groups of 3 scenes, one without
-    # lanes, lanes long enough for the 16-query path, unused rows at the end.
-    from adapt_jax.model.interaction import InteractionModule, PackedRows
+# Real (agents, lanes) per padded scene, all packed by the call into one group of rows: a
+# scene without lanes, one without agents. "few": runs off the 4-row tiles and the 16-key
+# steps; "many": runs of a scene long enough for the 16-query path and chunks of up to 128
+# rows (kChunkRows) that end inside a scene.
+INTERACTION_LAYOUTS = {"few": ([9, 20, 7, 15, 0, 12], [8, 0, 11, 5, 9, 4]),
+                       "many": ([150, 9, 140, 0, 300, 17], [37, 3, 150, 5, 0, 64])}
+
+
+@pytest.mark.parametrize("hidden, heads, layout, depth", [(128, 8, "few", 1), (32, 2, "few", 1), (128, 8, "many", 1),
+                                                          (128, 8, "few", 3)])
+def test_fused_interaction_matches_the_flax_module(hidden, heads, layout, depth):
+    # kernels.interaction_padded (the whole schedule in one call, which packs the real rows of
+    # the padded scenes itself) against the flax module in XLA on the padded rows; padded
+    # slots come out 0
+    from adapt_jax.model.interaction import ORDER, InteractionModule
 
     rng = np.random.default_rng(9)
-    ac, lc = np.array([[7, 20, 3], [12, 1, 9]]), np.array([[140, 0, 30], [9, 40, 66]])
-    na, nl = 36, 180
-    a_scene, l_scene = _rows(ac, na), _rows(lc, nl)
-    slot = lambda ids: jnp.asarray(np.tile(np.arange(ids.shape[1], dtype=np.int32), (2, 1)))  # noqa: E731
-    rows = (PackedRows(jnp.asarray(a_scene), slot(a_scene), 3, na), PackedRows(jnp.asarray(l_scene), slot(l_scene), 3, nl))
-    agents = jnp.asarray(rng.standard_normal((2, na, 128)), jnp.float32)
-    lanes = jnp.asarray(rng.standard_normal((2, nl, 128)), jnp.float32)
-    fused, blocks = (InteractionModule(128, 8, depth, 0.1, kernels=True, fused=f) for f in (True, False))
-    params = blocks.init(jax.random.PRNGKey(0), agents, lanes, *rows, True)["params"]
-    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
-    ga, gl = (jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in (agents, lanes))
-
-    def value_and_grads(module):
-        def loss(params, agents, lanes):
-            out = module.apply({"params": params}, agents, lanes, *rows, True)
-            return (out[0] * ga).sum() + (out[1] * gl).sum(), out
-
-        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, agents, lanes)
-
-    text = jax.jit(lambda p: fused.apply({"params": p}, agents, lanes, *rows, True)).lower(params).as_text()
-    assert text.count("AdaptInteractionInfer") == 1 and "AdaptBlockInfer" not in text
-    (_, out), grads = value_and_grads(fused)
-    (_, out0), grads0 = value_and_grads(blocks)
-    assert min(float(jnp.abs(o).max()) for o in out0) > 0.5
-    _close(out, out0, rel=1e-6)  # the same products and sums, row by row
-    _close(grads, grads0)
-    np.testing.assert_array_equal(np.isfinite(np.asarray(out[0])), True)
-
-
-def test_fused_interaction_packs_padded_rows_itself():
-    # kernels.interaction_padded: padded scenes and their masks (holes among the real slots,
-    # a scene without lanes, one without agents), packed inside the call -> on the real slots
-    # the values of the fused call on rows that pack_rows packed (the same rows in the same
-    # order) and of the flax module, 0 on the padded ones; gradients (its VJP: the padded flax
-    # path with the kernels) those of the flax module, to the model tests' 1e-4 of their scale
-    from adapt_jax.model.interaction import InteractionModule, pack_rows, unpack_rows
-
-    rng = np.random.default_rng(12)
-    B, A, L = 3, 11, 70
-    amask, lmask = rng.random((B, A)) < 0.7, rng.random((B, L)) < 0.8
-    lmask[1], amask[2] = False, False
-    amask, lmask = jnp.asarray(amask), jnp.asarray(lmask)
-    agents = jnp.asarray(rng.standard_normal((B, A, 128)), jnp.float32)
-    lanes = jnp.asarray(rng.standard_normal((B, L, 128)), jnp.float32)
-    fused, plain = InteractionModule(128, 8, 3, 0.1, kernels=True), InteractionModule(128, 8, 3, 0.1)
-    params = plain.init(jax.random.PRNGKey(0), agents, lanes, amask, lmask, True)["params"]
-    ga, gl = (jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in (agents, lanes))
-    ma, ml = amask[..., None], lmask[..., None]
-
-    def padded(params, agents, lanes):
-        return fused.apply({"params": params}, agents, lanes, amask, lmask, True, pack_in_kernel=True)
-
-    def flax(params, agents, lanes):
-        a, l = plain.apply({"params": params}, agents, lanes, amask, lmask, True)
-        return jnp.where(ma, a, 0), jnp.where(ml, l, 0)
-
-    def packed(params, agents, lanes):
-        (ra, pa), (rl, pl) = pack_rows(agents, amask, 1, B * A), pack_rows(lanes, lmask, 1, B * L)
-        a, l = fused.apply({"params": params}, ra, rl, pa, pl, True)
-        return unpack_rows(a, amask), unpack_rows(l, lmask)
-
-    text = jax.jit(padded).lower(params, agents, lanes).as_text()
+    na, nl = INTERACTION_LAYOUTS[layout]
+    amask, lmask = _real_slots(rng, na, max(na) + 3), _real_slots(rng, nl, max(nl) + 2)
+    agents, lanes = (jnp.asarray(rng.standard_normal((*m.shape, hidden)), jnp.float32) for m in (amask, lmask))
+    module = InteractionModule(hidden, heads, depth, 0.1)
+    params = _perturbed(module.init(jax.random.PRNGKey(0), agents, lanes, amask, lmask, True)["params"], rng)
+    want = jax.jit(lambda p: module.apply({"params": p}, agents, lanes, amask, lmask, True))(params)
+    blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
+    call = jax.jit(kernels.interaction_padded)
+    text = call.lower(blocks, agents, lanes, amask, lmask).as_text()
     assert text.count("AdaptInteractionPaddedInfer") == 1 and "gather" not in text
-    out, out_packed, out_flax = (jax.jit(f)(params, agents, lanes) for f in (padded, packed, flax))
-    _close(out, out_packed, rel=1e-6)
-    _close(out, out_flax)
-    assert float(jnp.abs(jnp.where(ma, 0, out[0])).max()) == 0.0 and float(jnp.abs(jnp.where(ml, 0, out[1])).max()) == 0.0
-    assert float(jnp.abs(out_flax[1][0]).max()) > 0.5
-
-    def grads(f):
-        loss = lambda *a: (f(*a)[0] * ga).sum() + (f(*a)[1] * gl).sum()  # noqa: E731
-        return jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(params, agents, lanes)
-
-    g1, g0 = grads(padded), grads(flax)
-    scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
-    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
-    assert float(jnp.abs(g1[1][2]).max()) == 0.0  # the agentless scene's padded agents
-
-
-def test_fused_inference_on_row_packs_gives_the_plain_models_outputs_and_gradients():
-    # deterministic calls with row packs: the interaction and the decoder in C++ on the padded
-    # rows (model/adapt.py), differentiated through their flax paths; padded agents get 0
-    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20), (4, 0), (1, 7)], pad=(2, 1, 3, 1))
-    plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
-    variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)
-
-    def value_and_grad(model, pack):
-        def loss(params):
-            out = model.apply({"params": params}, batch, pack=pack)
-            return adapt_loss(out, batch, True)[0], out
-
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
-
-    pack = PackBudget.of(batch, 2, rows=True)
-    text = jax.jit(lambda v: cpp.apply(v, batch, pack=pack)).lower(variables).as_text()
-    assert "AdaptInteractionPaddedInfer" in text and "AdaptDecoderInfer" in text
-    (l1, out1), g1 = value_and_grad(cpp, pack)
-    (l0, out0), g0 = value_and_grad(plain, PackBudget.of(batch, 2))
-    assert abs(float(l1) - float(l0)) <= 1e-5 * abs(float(l0))
-    scale = max(float(jnp.abs(g).max()) for g in jax.tree.leaves(g0))
-    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0))) <= 1e-4 * scale
-    mask = np.asarray(batch.agent_mask)
-    for a, b in zip(out1, out0):
-        a, b = np.asarray(a), np.asarray(b)
-        assert np.abs(a - b)[mask].max() <= 1e-4 * max(np.abs(b).max(), 1.0)
-        assert not np.any(a[~mask])
-    one = jax.tree.map(lambda x: x[1], batch)  # a scene without a batch axis: the same rows
-    t = jax.jit(lambda v: cpp.apply(v, one, pack=PackBudget.of(one, 1, rows=True)).trajectories)(variables)
-    assert t.shape == out1[0].shape[1:]
-    np.testing.assert_allclose(np.asarray(t)[mask[1]], np.asarray(out1[0])[1][mask[1]], rtol=0, atol=1e-5)
+    got = call(blocks, agents, lanes, amask, lmask)
+    for g, w, m in zip(got, want, (amask, lmask)):
+        m = np.asarray(m)
+        assert float(np.abs(np.asarray(w)[m]).max()) > 0.5
+        _close(np.asarray(g)[m], np.asarray(w)[m])
+        assert not np.any(np.asarray(g)[~m])
+        np.testing.assert_array_equal(np.isfinite(np.asarray(g)), True)
 
 
 @pytest.mark.parametrize("hidden, columns", [(128, None), (128, (118, 128)), (32, (0, 10))])
-def test_fused_subgraph_matches_the_packed_subgraph(hidden, columns):
-    # 2 groups of 2 scenes of 30 polylines (some without vectors) of up to 9 vectors: chunks of
-    # whole polylines across the kernel's 48-row target; the fused path in inference only
-    from adapt_jax.model.subgraph import PolylineSubgraph, pack_budget
+def test_fused_subgraph_matches_the_flax_subgraph(hidden, columns):
+    # kernels.polyline_subgraph on 2 groups of 2 scenes of 30 polylines (some without vectors)
+    # of up to 9 vectors: chunks of whole polylines across the kernel's 48-row target
+    from adapt_jax.model.subgraph import PolylineSubgraph, held_columns, pack_budget
 
     rng = np.random.default_rng(7)
     B, P, V, F = 4, 30, 9, 128
@@ -401,75 +286,89 @@ def test_fused_subgraph_matches_the_packed_subgraph(hidden, columns):
         keep = np.zeros(F, bool)
         keep[columns[0]:columns[1]] = True
         vectors *= keep
-    vectors = jnp.asarray(vectors * mask[..., None])
-    mask = jnp.asarray(mask)
+    vectors, mask = jnp.asarray(vectors * mask[..., None]), jnp.asarray(mask)
+    module = PolylineSubgraph(hidden, 3, kernels=True)
     pack = pack_budget(np.asarray(mask), groups=2)
-    fused, plain = (PolylineSubgraph(hidden, 3, kernels=True, fused=f) for f in (True, False))
-    params = plain.init(jax.random.PRNGKey(1), vectors, mask, pack, columns)["params"]
-    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
-    g = jnp.asarray(rng.standard_normal((B, P, hidden)), jnp.float32)
-
-    def value_and_grads(module):
-        def loss(params, vectors):
-            out = module.apply({"params": params}, vectors, mask, pack, columns, True)
-            return (out * g).sum(), out
-
-        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(params, vectors)
-
-    (_, out), grads = value_and_grads(fused)
-    (_, out0), grads0 = value_and_grads(plain)
-    assert float(jnp.abs(out0).max()) > 0.5
-    _close(out, out0)
-    _close(grads, grads0)
+    params = _perturbed(module.init(jax.random.PRNGKey(1), vectors, mask, pack, columns)["params"], rng)
+    want = jax.jit(lambda p: module.apply({"params": p}, vectors, mask, pack, columns))(params)
+    held, row0 = held_columns(F, columns), columns[0] if columns else 0
+    got = jax.jit(lambda p: kernels.polyline_subgraph(p, vectors.reshape(2, -1, V, F), mask.reshape(2, -1, V),
+                                                      hidden, held, row0))(params).reshape(B, P, hidden)
+    assert float(jnp.abs(want).max()) > 0.5
+    _close(got, want)
     empty = ~np.asarray(mask).any(-1)
-    assert empty.any() and float(jnp.abs(out[empty]).max()) == 0.0
+    assert empty.any() and float(jnp.abs(got[empty]).max()) == 0.0
 
 
 @pytest.mark.parametrize("head, hidden", [("adaptive", 128), ("static", 128), ("adaptive", 32)])
 def test_fused_decoder_matches_the_flax_decoder(head, hidden):
-    # 2 groups of 7 packed agent rows (off the kernel's 4-agent chunks), 6 modes, 30 steps
+    # kernels.trajectory_decoder on 2 groups of 7 agent rows (off the kernel's 4-agent chunks),
+    # 6 modes, 30 steps; the rows the mask leaves out come out 0
     from adapt_jax.model.decoder import TrajectoryDecoder
 
     rng = np.random.default_rng(8)
     agents = jnp.asarray(rng.standard_normal((2, 7, hidden)), jnp.float32)
     meta = jnp.asarray(rng.standard_normal((2, 7, 5)), jnp.float32)
-    fused, plain = (TrajectoryDecoder(head, 6, 30, True, True, kernels=True, fused=f) for f in (True, False))
-    params = plain.init(jax.random.PRNGKey(2), agents, meta)["params"]
-    params = jax.tree.map(lambda a: a + 0.1 * jnp.asarray(rng.standard_normal(a.shape), jnp.float32), params)
-    gs = [jnp.asarray(rng.standard_normal(s), jnp.float32) for s in ((2, 7, 6, 30, 2), (2, 7, 6), (2, 7, 6, 2))]
-
-    def value_and_grads(module):
-        def loss(params, agents, meta):
-            out = module.apply({"params": params}, agents, meta, True)
-            return sum((o * g).sum() for o, g in zip(out, gs)), out
-
-        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(params, agents, meta)
-
-    (_, out), grads = value_and_grads(fused)
-    (_, out0), grads0 = value_and_grads(plain)
-    for o, o0 in zip(out, out0):
-        assert float(jnp.abs(o0).max()) > 0.1
-        _close(o, o0)
-    _close(grads, grads0)
+    mask = jnp.asarray(rng.random((2, 7)) < 0.7)
+    module = TrajectoryDecoder(head, 6, 30, True, True, kernels=True)
+    params = _perturbed(module.init(jax.random.PRNGKey(2), agents, meta)["params"], rng)
+    want = jax.jit(lambda p: module.apply({"params": p}, agents, meta, mask))(params)
+    got = jax.jit(lambda p: kernels.trajectory_decoder(p, agents, meta, 6, 30, mask))(params)
+    for g, w in zip(got, want):
+        assert float(jnp.abs(w).max()) > 0.1
+        _close(g, w)
+        assert not np.any(np.asarray(g)[~np.asarray(mask)])
 
 
-def test_fused_model_reads_a_narrow_batch_as_the_wide_one():
+def test_fused_forward_gives_the_models_outputs():
+    # adapt_jax.inference: with cpu_kernels, predict and eval run the three C++ stages and give
+    # the model's outputs (the loss to 1e-5) on the real agents, 0 on padded ones
+    from adapt_jax import inference
+
+    batch = random_batch(np.random.default_rng(2), [(5, 12), (3, 20), (4, 0), (1, 7)], pad=(2, 1, 3, 1))
+    plain, cpp = ADAPT(SMALL), ADAPT(dataclasses.replace(SMALL, cpu_kernels=True))
+    variables = jax.jit(plain.init)(jax.random.PRNGKey(0), batch)
+    assert inference.fused_unsupported(cpp.config) is None and not inference.uses_pack(cpp.config)
+    assert inference.uses_pack(plain.config)
+    run = jax.jit(lambda v, b: inference.forward(cpp, v, b))
+    text = run.lower(variables, batch).as_text()
+    assert all(t in text for t in ("AdaptSubgraphInfer", "AdaptInteractionPaddedInfer", "AdaptDecoderInfer"))
+    out1 = run(variables, batch)
+    out0 = jax.jit(lambda v: inference.forward(plain, v, batch, PackBudget.of(batch, 2)))(variables)
+    l1, l0 = (float(adapt_loss(o, batch, True)[0]) for o in (out1, out0))
+    assert abs(l1 - l0) <= 1e-5 * abs(l0)
+    mask = np.asarray(batch.agent_mask)
+    for a, b in zip(out1, out0):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(a - b)[mask].max() <= 1e-4 * max(np.abs(b).max(), 1.0)
+        assert not np.any(a[~mask])
+    one = jax.tree.map(lambda x: x[1], batch)  # a scene without a batch axis: the same rows
+    t = run(variables, one).trajectories
+    assert t.shape == out1.trajectories.shape[1:]
+    np.testing.assert_allclose(np.asarray(t)[mask[1]], np.asarray(out1.trajectories)[1][mask[1]], rtol=0, atol=1e-5)
+    for cfg in (dataclasses.replace(cpp.config, interaction_order="sequential"),
+                dataclasses.replace(cpp.config, refinement=False)):
+        assert inference.uses_pack(cfg)  # the modules' path, with the kernels inside
+
+
+def test_fused_forward_reads_a_narrow_batch_as_the_wide_one():
     # the fused subgraphs read a narrow batch's columns against the first layer's rows of the
-    # official columns (row0), the whole inference forward equal to the wide batch's
+    # official columns (row0), the whole forward equal to the wide batch's
+    from adapt_jax import inference
     from adapt_jax.interop import official
 
     scenes = synthetic_scene_dicts(2, seed=6)
     wide, narrow = (official.collate(scenes, narrow=n) for n in (False, True))
-    model = ADAPT(dataclasses.replace(SMALL, cpu_kernels=True, input_columns="official"))
-    variables = jax.jit(model.init)(jax.random.PRNGKey(0), wide)
-    pack = PackBudget.of(wide, 1, rows=True)
-    run = jax.jit(lambda v, b: model.apply(v, b, pack=pack))
-    text = jax.jit(lambda v, b: model.apply(v, b, pack=pack)).lower(variables, narrow).as_text()
-    assert text.count("AdaptSubgraphInfer") == 2
-    out0, out1 = run(variables, wide), run(variables, narrow)
+    cfg = dataclasses.replace(SMALL, cpu_kernels=True, input_columns="official")
+    params = jax.jit(ADAPT(cfg).init)(jax.random.PRNGKey(0), wide)["params"]
+    run = jax.jit(lambda p, b: inference.fused_forward(cfg, p, b))
+    assert run.lower(params, narrow).as_text().count("AdaptSubgraphInfer") == 2
+    out0, out1 = run(params, wide), run(params, narrow)
     assert float(jnp.abs(out0.trajectories).max()) > 0.1
     np.testing.assert_array_equal(np.asarray(out1.trajectories), np.asarray(out0.trajectories))
     np.testing.assert_array_equal(np.asarray(out1.logits), np.asarray(out0.logits))
+    with pytest.raises(ValueError, match="narrow batch"):
+        inference.fused_forward(SMALL, params, narrow)
 
 
 def test_loading_the_kernels_keeps_subnormal_floats():

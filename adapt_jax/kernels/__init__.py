@@ -11,12 +11,11 @@ XLA through `jax.ffi` (`model.cpu_kernels=true`):
 - `matmul`: x @ w with XLA's product and input gradient, and the weight gradient xᵀ g in
   AVX-512 register blocks (XLA runs that transposed product at about half its rate);
 - `segment_max`: the packed subgraph's per-polyline max and its gradient;
-- inference (deterministic calls with row packs): `polyline_subgraph`, `attention_block`,
-  `interaction` (all of the interaction module's blocks; `interaction_padded` packs the real
-  rows of padded scenes itself) and `trajectory_decoder`, each
-  module's whole forward pass in one call that splits its rows into chunks and shares them
-  with helper threads (dense.h) when a CPU is free for them (`call_threads`); the model
-  differentiates them through its own flax path.
+- inference (adapt_jax/inference.py): `polyline_subgraph`, `interaction_padded` (all of the
+  interaction module's blocks, on the real rows of padded scenes, which it packs itself) and
+  `trajectory_decoder`, each stage's whole forward pass in one call that splits its rows
+  into chunks and shares them with helper threads (dense.h) when a CPU is free for them
+  (`call_threads`). They are not differentiable.
 
 They compute the same functions as the flax code to float32 rounding (tests/test_kernels.py)
 and make the full-size batch-64 train step about 2× faster and one scene's prediction about
@@ -59,7 +58,7 @@ SOURCES = {"layer_norm.cc": ((), ("AdaptLnForward", "AdaptLnBackward", "AdaptLnR
                                  "AdaptRaggedAttnBackward")),
            "weight_grad.cc": ((), ("AdaptWeightGrad",)),
            "segment_max.cc": ((), ("AdaptSegMaxForward", "AdaptSegMaxBackward")),
-           "block.cc": ((), ("AdaptBlockInfer", "AdaptInteractionInfer", "AdaptInteractionPaddedInfer")),
+           "block.cc": ((), ("AdaptInteractionPaddedInfer",)),
            "subgraph.cc": ((), ("AdaptSubgraphInfer",)),
            "decoder.cc": ((), ("AdaptDecoderInfer",))}
 
@@ -351,37 +350,14 @@ BLOCK_WEIGHTS = ("multiheadattention/query/kernel", "multiheadattention/query/bi
                  "norm2/scale", "norm2/bias")
 
 
-def attention_block(params, x: jax.Array, kv: jax.Array, q_scene: jax.Array, k_scene: jax.Array,
-                    scenes: int) -> jax.Array:
-    """The forward pass of `adapt_jax.model.attention.AttentionBlock` on packed rows without
-    dropout, in one C++ call that shares its chunks with the helper threads: params
-    the block's parameters (`BLOCK_WEIGHTS`), x (G, nQ, D) the query rows, kv (G, nK, D) the
-    key rows, q_scene (G, nQ) and k_scene (G, nK) int32 their scenes in the group (ascending;
-    ids >= `scenes` are unused rows) -> (G, nQ, D). Not differentiable by itself."""
-    return _ffi_call("AdaptBlockInfer", jax.ShapeDtypeStruct(x.shape, x.dtype), x, kv, q_scene, k_scene,
-                     *(_get(params, p) for p in BLOCK_WEIGHTS), scenes=np.int64(scenes),
-                     threads=np.int64(call_threads()))
-
-
-def interaction(blocks, agents: jax.Array, lanes: jax.Array, a_scene: jax.Array, l_scene: jax.Array,
-                scenes: int) -> tuple[jax.Array, jax.Array]:
-    """The forward pass of `adapt_jax.model.interaction.InteractionModule` in its iterative
-    order on packed rows without dropout, in one C++ call (each block's keys are projected
-    by the chunks of the block before it, which wrote their rows): blocks the blocks'
-    parameters in schedule order (LA, LL, AL, AA per round), agents (G, nA, D), lanes (G, nL,
-    D), a_scene (G, nA) and l_scene (G, nL) int32 their scenes (as in `attention_block`) ->
-    (agents, lanes) after the last block. Not differentiable by itself."""
-    weights = [_get(p, path) for p in blocks for path in BLOCK_WEIGHTS]
-    out = (jax.ShapeDtypeStruct(agents.shape, agents.dtype), jax.ShapeDtypeStruct(lanes.shape, lanes.dtype))
-    return tuple(_ffi_call("AdaptInteractionInfer", out, agents, lanes, a_scene, l_scene, *weights,
-                           scenes=np.int64(scenes), threads=np.int64(call_threads())))
-
-
 def interaction_padded(blocks, agents: jax.Array, lanes: jax.Array, agent_mask: jax.Array,
                        lane_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """`interaction` on padded rows: agents (B, A, D), lanes (B, L, D) and their masks (B, A),
-    (B, L); the call packs the real rows of the B scenes itself -> (agents, lanes) after the
-    last block, 0 in the padded slots. Not differentiable by itself."""
+    """The forward pass of `adapt_jax.model.interaction.InteractionModule` in its iterative
+    order without dropout, in one C++ call (each block's keys are projected by the chunks of
+    the block before it, which wrote their rows): blocks the blocks' parameters in schedule
+    order (LA, LL, AL, AA per round, `BLOCK_WEIGHTS` each), agents (B, A, D), lanes (B, L, D)
+    and their masks (B, A), (B, L); the call packs the real rows of the B scenes itself ->
+    (agents, lanes) after the last block, 0 in the padded slots."""
     weights = [_get(p, path) for p in blocks for path in BLOCK_WEIGHTS]
     out = (jax.ShapeDtypeStruct(agents.shape, agents.dtype), jax.ShapeDtypeStruct(lanes.shape, lanes.dtype))
     return tuple(_ffi_call("AdaptInteractionPaddedInfer", out, agents, lanes, agent_mask, lane_mask, *weights,

@@ -1,17 +1,17 @@
-// The forward pass of adapt_jax/model/attention.py's attention block on packed rows
-// (model.cpu_kernels, inference), fused into one call whose chunks the process's helper
-// threads share (dense.h):
+// The interaction module's forward pass (adapt_jax/model/interaction.py, iterative order,
+// inference) in one call whose chunks the process's helper threads share (dense.h). Each
+// attention block, on packed rows:
 //   q = x Wq + bq, k = kv Wk, v = kv Wv + bv (heads of 16), every query attends to every
 //   key of its scene (softmax(q kᵀ / 4), no dropout), a = ctx Wo + bo,
 //   x1 = LN1(a + x), out = LN2(relu(LN(x1 W1 + b1)) W2 + b2 + x1).
-// Phase 1 projects the keys and values (chunks of key rows), phase 2 runs everything else
-// on chunks of query rows, which need no other query row. Rows without keys (unused pack
-// rows, scenes without keys) get a zero context, as in the training kernels.
+// Its keys and values are projected by chunks of key rows; everything else runs on chunks
+// of query rows, which need no other query row. Rows without keys (unused pack rows, scenes
+// without keys) get a zero context, as in the training kernels.
 //
-// The interaction module's iterative schedule (LA, LL, AL, AA, `depth` times) in one call:
-// each block's keys are the rows the block before it wrote, so each query chunk also
-// projects the next block's keys and values from the rows it has just written, and a block
-// waits only for the one before it (one phase per block, and one for the first keys).
+// The schedule (LA, LL, AL, AA, `depth` times): each block's keys are the rows the block
+// before it wrote, so each query chunk also projects the next block's keys and values from
+// the rows it has just written, and a block waits only for the one before it (one phase per
+// block, and one for the first keys).
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
@@ -382,54 +382,6 @@ ffi::Error block_weights(ffi::RemainingArgs& weights, size_t first, size_t count
   return ffi::Error::Success();
 }
 
-}  // namespace
-
-static ffi::Error BlockInfer(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kv,
-                             ffi::Buffer<ffi::S32> q_scene, ffi::Buffer<ffi::S32> k_scene, ffi::RemainingArgs weights,
-                             int64_t scenes, int64_t threads, ffi::ResultBuffer<ffi::F32> out) {
-  const auto dx = x.dimensions(), dk = kv.dimensions();
-  if (dx.size() != 3 || dk.size() != 3 || dx[0] != dk[0] || dx[2] != dk[2] || dx[2] % 16)
-    return ffi::Error::InvalidArgument("attention block: x (G, nQ, D) and kv (G, nK, D) with D a multiple of 16");
-  const int64_t G = dx[0], nQ = dx[1], nK = dk[1], D = dx[2];
-  std::vector<Block> blocks;
-  if (auto err = block_weights(weights, 0, 1, D, blocks); err.failure()) return err;
-  static thread_local Keys kept;  // its scratch kept for the thread's next call
-  Keys& K = kept;  // (the helpers' chunks must see the caller's, not their own thread_local)
-  if (!K.index(G, nK, D / 16, scenes, k_scene.typed_data()) || !ascending(q_scene.typed_data(), G, nQ))
-    return ffi::Error::InvalidArgument("attention block: the rows' scene ids must ascend");
-  const Block& B = blocks[0];
-  const float *xp = x.typed_data(), *kvp = kv.typed_data();
-  const int32_t* qsp = q_scene.typed_data();
-  float* op = out->typed_data();
-  const Chunks kc = Chunks::split(nK, threads), qc = Chunks::split(nQ, threads);
-  const int64_t totals[2] = {kc.total(G), qc.total(G)};
-  Team::run(threads, 2, totals, [&](int phase, int64_t c) {
-    int64_t g, i0, i1;
-    if (phase == 0) {
-      kc.at(c, &g, &i0, &i1);
-      K.project(g, i0, i1, kvp + g * nK * D, B.w);
-    } else {
-      qc.at(c, &g, &i0, &i1);
-      B.queries(K, qsp + g * nQ, xp + g * nQ * D, op + g * nQ * D, i0, i1, g);
-    }
-  });
-  K.trim();
-  return ffi::Error::Success();
-}
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptBlockInfer, BlockInfer,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .RemainingArgs()
-                                  .Attr<int64_t>("scenes")
-                                  .Attr<int64_t>("threads")
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
-namespace {
-
 // The interaction's schedule in place on packed rows: ap (G, nA, D), lp (G, nL, D) and their
 // scene ids as, ls (G, nA), (G, nL); blocks in schedule order (LA, LL, AL, AA, `depth` times).
 ffi::Error interact(int64_t G, int64_t nA, int64_t nL, int64_t D, float* ap, float* lp, const int32_t* as,
@@ -477,38 +429,8 @@ ffi::Error schedule_weights(ffi::RemainingArgs& weights, int64_t D, std::vector<
 
 }  // namespace
 
-// The interaction: agents (G, nA, D), lanes (G, nL, D) and their scene ids; weights: 17 per
-// block in schedule order (LA, LL, AL, AA; `depth` times) -> the agents and lanes after it.
-static ffi::Error InteractionInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,
-                                   ffi::Buffer<ffi::S32> a_scene, ffi::Buffer<ffi::S32> l_scene,
-                                   ffi::RemainingArgs weights, int64_t scenes, int64_t threads,
-                                   ffi::ResultBuffer<ffi::F32> agents_out, ffi::ResultBuffer<ffi::F32> lanes_out) {
-  const auto da = agents.dimensions(), dl = lanes.dimensions();
-  if (da.size() != 3 || dl.size() != 3 || da[0] != dl[0] || da[2] != dl[2] || da[2] % 16)
-    return ffi::Error::InvalidArgument("interaction: agents (G, nA, D) and lanes (G, nL, D) with D a multiple of 16");
-  const int64_t G = da[0], nA = da[1], nL = dl[1], D = da[2];
-  std::vector<Block> blocks;
-  if (auto err = schedule_weights(weights, D, blocks); err.failure()) return err;
-  float *ap = agents_out->typed_data(), *lp = lanes_out->typed_data();
-  std::memcpy(ap, agents.typed_data(), G * nA * D * sizeof(float));
-  std::memcpy(lp, lanes.typed_data(), G * nL * D * sizeof(float));
-  return interact(G, nA, nL, D, ap, lp, a_scene.typed_data(), l_scene.typed_data(), scenes, blocks, threads);
-}
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(AdaptInteractionInfer, InteractionInfer,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .RemainingArgs()
-                                  .Attr<int64_t>("scenes")
-                                  .Attr<int64_t>("threads")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
 // The interaction on padded rows: agents (B, A, D), lanes (B, L, D) and their masks (B, A), (B, L);
-// weights as for InteractionInfer -> the agents and lanes after it, 0 in the padded slots. The call
+// weights: 17 per block in schedule order (LA, LL, AL, AA; `depth` times) -> the agents and lanes after it, 0 in the padded slots. The call
 // packs the real rows of all B scenes itself (one group, in scene order), so that no XLA op
 // gathers or scatters them.
 static ffi::Error InteractionPaddedInfer(ffi::Buffer<ffi::F32> agents, ffi::Buffer<ffi::F32> lanes,

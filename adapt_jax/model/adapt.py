@@ -6,10 +6,9 @@ All modules act on trailing axes, so the model takes a batch with any leading ba
 `pack` (static, from `PackBudget.of(batch)` on the host) runs the subgraphs on the real
 vectors only (model/subgraph.py); the result is the same function as the dense call. With
 `model.cpu_kernels`, its row budgets (`PackBudget.of(batch, rows=True)`) run the
-interaction and the decoder on the real agents and lanes only (model/interaction.py); in
-deterministic calls both are C++ calls on the padded rows and their masks (the interaction
-packs the real rows itself). Outputs at padded agent slots are not defined (those paths give
-them zeros).
+interaction and the decoder on the real agents and lanes only (model/interaction.py).
+Outputs at padded agent slots are not defined (the packed rows give them zeros). Inference
+with the kernels runs each stage in one C++ call instead (adapt_jax/inference.py).
 """
 from __future__ import annotations
 
@@ -206,23 +205,15 @@ class ADAPT(nn.Module):
         if batch.narrow and not official:
             raise ValueError("a narrow batch (the official columns only) needs model.input_columns='official'")
         agents = agent_encoder(batch.agent_vectors, batch.agent_vector_mask, pack and pack.agents,
-                               OFFICIAL_AGENT_COLUMNS if official else None, deterministic)  # (..., A, D)
+                               OFFICIAL_AGENT_COLUMNS if official else None)  # (..., A, D)
         lanes = self.lane_subgraph(batch.lane_vectors, batch.lane_vector_mask, pack and pack.lanes,
-                                   OFFICIAL_LANE_COLUMNS if official else None, deterministic)  # (..., L, D)
-        if pack is not None and pack.agent_rows is not None and self.interaction_module.fuses(deterministic):
-            # the C++ calls take the padded rows (B, S, ...) and their masks (the interaction packs them)
-            lead = batch.agent_mask.shape[:-1]
-            flat = lambda x: x.reshape(-1, *x.shape[len(lead):])  # noqa: E731
-            agents, _ = self.interaction_module(flat(agents), flat(lanes), flat(batch.agent_mask),
-                                                flat(batch.lane_mask), True, pack_in_kernel=True)
-            out = self.trajectory_decoder(agents, flat(batch.meta), True, mask=flat(batch.agent_mask))
-            return ModelOutput(*(o.reshape(*lead, *o.shape[1:]) for o in out))
+                                   OFFICIAL_LANE_COLUMNS if official else None)  # (..., L, D)
         if pack is not None and pack.agent_rows is not None and self.interaction_module.kernels:
             agents, agent_rows = pack_rows(agents, batch.agent_mask, *pack.agent_rows)  # (G, nA, D)
             lanes, lane_rows = pack_rows(lanes, batch.lane_mask, *pack.lane_rows)
             agents, _ = self.interaction_module(agents, lanes, agent_rows, lane_rows, deterministic)
             meta, _ = pack_rows(batch.meta, batch.agent_mask, *pack.agent_rows)
-            out = self.trajectory_decoder(agents, meta, deterministic)
+            out = self.trajectory_decoder(agents, meta)
             return ModelOutput(*(unpack_rows(o, batch.agent_mask) for o in out))
         agents, _ = self.interaction_module(agents, lanes, batch.agent_mask, batch.lane_mask,
                                             deterministic)

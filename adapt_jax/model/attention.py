@@ -10,8 +10,6 @@ padding: its context is 0.
 """
 from __future__ import annotations
 
-import functools
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -113,45 +111,12 @@ class AttentionBlock(nn.Module):
     num_heads: int = 8
     dropout: float = 0.1
     kernels: bool = False  # C++ attention core and LayerNorms (model.cpu_kernels)
-    fused: bool = True  # with `kernels`, inference on packed rows in one C++ call
 
     @nn.compact
     def __call__(self, query: jax.Array, key_value: jax.Array, mask, deterministic: bool = True) -> jax.Array:
-        if self.kernels and self.fused and isinstance(mask, tuple) and deterministic and not self.is_initializing():
-            return _fused_block((self.hidden, self.num_heads, mask[0].scenes, mask[0].pad, mask[1].pad),
-                                self.variables["params"], query, key_value, mask[0].scene, mask[0].slot,
-                                mask[1].scene, mask[1].slot)
         attn = MultiHeadAttention(self.hidden, self.num_heads, self.dropout, self.kernels,
                                   name="multiheadattention")
         query = layer_norm("norm1", self.kernels)(attn(query, key_value, mask, deterministic) + query)
         ffn = MLP(self.hidden, kernels=self.kernels, name="ffn_layer")
         return layer_norm("norm2", self.kernels)(ffn(query) + query)
 
-
-# Inference on packed rows (model.cpu_kernels, no dropout): the whole block in one C++ call
-# (`ops.attention_block`), differentiated through the block's own flax path.
-def _unfused_block(static, params, query, key_value, q_scene, q_slot, k_scene, k_slot):
-    from adapt_jax.model.interaction import PackedRows
-
-    hidden, heads, scenes, qpad, kpad = static
-    rows = (PackedRows(q_scene, q_slot, scenes, qpad), PackedRows(k_scene, k_slot, scenes, kpad))
-    return AttentionBlock(hidden, heads, 0.0, kernels=True, fused=False, parent=None).apply(
-        {"params": params}, query, key_value, rows, True)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _fused_block(static, params, query, key_value, q_scene, q_slot, k_scene, k_slot):
-    return ops_for(True).attention_block(params, query, key_value, q_scene, k_scene, static[2])
-
-
-def _fused_block_fwd(static, params, *args):
-    return _fused_block(static, params, *args), (params, args)
-
-
-def _fused_block_bwd(static, res, g):
-    params, args = res
-    _, vjp = jax.vjp(lambda p, q, kv: _unfused_block(static, p, q, kv, *args[2:]), params, *args[:2])
-    return (*vjp(g), None, None, None, None)
-
-
-_fused_block.defvjp(_fused_block_fwd, _fused_block_bwd)

@@ -9,7 +9,6 @@ endpoint head learns only from the terms on the final point.
 """
 from __future__ import annotations
 
-import functools
 from typing import Optional
 
 import flax.linen as nn
@@ -18,7 +17,6 @@ import jax.numpy as jnp
 
 from adapt_jax.model.heads import AdaptiveHead, StaticHead
 from adapt_jax.model.mlp import MLP
-from adapt_jax.model.ops import ops_for
 
 
 class TrajectoryDecoder(nn.Module):
@@ -28,21 +26,13 @@ class TrajectoryDecoder(nn.Module):
     stop_gradient: bool = True
     refinement: bool = True
     kernels: bool = False  # LayerNorms and weight gradients in C++ (model.cpu_kernels)
-    fused: bool = True  # with `kernels`, inference in one C++ call
 
     @nn.compact
-    def __call__(self, agent_features: jax.Array, meta: jax.Array, inference: bool = False,
-                 mask: Optional[jax.Array] = None):
+    def __call__(self, agent_features: jax.Array, meta: jax.Array, mask: Optional[jax.Array] = None):
         """agent_features (..., A, D), meta (..., A, 5) ->
         trajectories (..., A, K, T, 2), logits (..., A, K), raw endpoints (..., A, K, 2); with
-        `mask` (..., A), 0 for the agents it leaves out. `inference` with `kernels` on rows (G,
-        n, D), packed or padded: the forward pass in one C++ call (`ops.trajectory_decoder`),
-        which decodes only the rows of `mask`."""
+        `mask` (..., A), 0 for the agents it leaves out."""
         K, T = self.num_modes, self.num_future
-        if (inference and self.kernels and self.fused and self.refinement and agent_features.ndim == 3
-                and 2 * K <= 64 and T >= 2 and not self.is_initializing()):
-            return _fused_decoder((self.head, K, T, self.stop_gradient), self.variables["params"], agent_features,
-                                  meta, mask)
         sg = jax.lax.stop_gradient if self.stop_gradient else (lambda x: x)
         f = jnp.concatenate([agent_features, meta], axis=-1)  # (..., A, 133)
         if self.head == "static":
@@ -67,24 +57,3 @@ class TrajectoryDecoder(nn.Module):
         return tuple(jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - mask.ndim)), o, 0.0)
                      for o in (trajectories, logits, endpoints))
 
-
-# Inference (model.cpu_kernels): the forward pass in one C++ call, differentiated through the
-# module's own path.
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _fused_decoder(static, params, agents, meta, mask):
-    return ops_for(True).trajectory_decoder(params, agents, meta, static[1], static[2], mask)
-
-
-def _fused_decoder_fwd(static, params, agents, meta, mask):
-    return _fused_decoder(static, params, agents, meta, mask), (params, agents, meta, mask)
-
-
-def _fused_decoder_bwd(static, res, g):
-    head, K, T, stop_gradient = static
-    params, agents, meta, mask = res
-    module = TrajectoryDecoder(head, K, T, stop_gradient, True, kernels=True, fused=False, parent=None)
-    _, vjp = jax.vjp(lambda p, a, m: module.apply({"params": p}, a, m, mask=mask), params, agents, meta)
-    return (*vjp(g), None)
-
-
-_fused_decoder.defvjp(_fused_decoder_fwd, _fused_decoder_bwd)

@@ -13,7 +13,6 @@ rows get the values they get on the padded tensors.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import flax.linen as nn
 import jax
@@ -21,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from adapt_jax.model.attention import AttentionBlock
-from adapt_jax.model.ops import ops_for
 from adapt_jax.model.subgraph import check_budget
 
 ORDER = ("LA", "LL", "AL", "AA")
@@ -74,7 +72,6 @@ class InteractionModule(nn.Module):
     dropout: float = 0.1
     order: str = "iterative"
     kernels: bool = False  # C++ attention cores and LayerNorms (model.cpu_kernels)
-    fused: bool = True  # with `kernels`, inference on packed rows in the iterative order in one C++ call
 
     def setup(self):
         def blocks():
@@ -82,29 +79,15 @@ class InteractionModule(nn.Module):
                     for _ in range(self.depth)]
         self.LA, self.LL, self.AL, self.AA = blocks(), blocks(), blocks(), blocks()
 
-    def fuses(self, deterministic: bool) -> bool:
-        """Whether a call runs all blocks in one C++ call (`ops.interaction`)."""
-        return (self.kernels and self.fused and deterministic and self.order == "iterative"
-                and self.depth <= 3 and not self.is_initializing())  # the call's 1 + 4 depth phases (dense.h: Team)
-
     def __call__(self, agents: jax.Array, lanes: jax.Array, agent_mask, lane_mask,
-                 deterministic: bool = True, pack_in_kernel: bool = False):
+                 deterministic: bool = True):
         """agents (..., A, D), lanes (..., L, D), masks (..., A), (..., L) -> same shapes; or
         (with `kernels`) packed rows agents (G, nA, D), lanes (G, nL, D) with their
-        `PackedRows` in place of the masks. `pack_in_kernel` (padded (B, A, D), (B, L, D) and
-        their masks, where `fuses`): the C++ call packs the real rows itself
-        (`ops.interaction_padded`), and the padded slots come out 0."""
-        if pack_in_kernel and self.fuses(deterministic) and not isinstance(agent_mask, PackedRows):
-            static = (self.hidden, self.num_heads, self.depth)
-            return _fused_interaction_padded(static, self.variables["params"], agents, lanes, agent_mask, lane_mask)
+        `PackedRows` in place of the masks."""
         if isinstance(agent_mask, PackedRows):
             if not self.kernels:
                 raise ValueError("packed rows need the C++ kernels (model.cpu_kernels)")
             ra, rl = agent_mask, lane_mask
-            if self.fuses(deterministic):
-                static = (self.hidden, self.num_heads, self.depth, ra.scenes, ra.pad, rl.pad)
-                return _fused_interaction(static, self.variables["params"], agents, lanes, ra.scene, ra.slot,
-                                          rl.scene, rl.slot)
             masks = dict(LA=(rl, ra), LL=(rl, rl), AL=(ra, rl), AA=(ra, ra))
             return self._run(agents, lanes, masks, deterministic)
         masks = dict(LA=pair_mask(lane_mask, agent_mask), LL=pair_mask(lane_mask, lane_mask),
@@ -134,53 +117,3 @@ class InteractionModule(nn.Module):
             agents, lanes = step(kind, layer, agents, lanes)
         return agents, lanes
 
-
-# Inference on packed rows (model.cpu_kernels, no dropout, the iterative order): all blocks
-# in one C++ call (`ops.interaction`), differentiated through the blocks one by one.
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _fused_interaction(static, params, agents, lanes, a_scene, a_slot, l_scene, l_slot):
-    depth, scenes = static[2], static[3]
-    blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
-    return ops_for(True).interaction(blocks, agents, lanes, a_scene, l_scene, scenes)
-
-
-def _fused_interaction_fwd(static, params, *args):
-    return _fused_interaction(static, params, *args), (params, args)
-
-
-def _fused_interaction_bwd(static, res, g):
-    hidden, heads, depth, scenes, apad, lpad = static
-    params, (agents, lanes, a_scene, a_slot, l_scene, l_slot) = res
-    module = InteractionModule(hidden, heads, depth, 0.0, "iterative", kernels=True, fused=False, parent=None)
-    rows = (PackedRows(a_scene, a_slot, scenes, apad), PackedRows(l_scene, l_slot, scenes, lpad))
-    _, vjp = jax.vjp(lambda p, a, l: module.apply({"params": p}, a, l, *rows, True), params, agents, lanes)
-    return (*vjp(g), None, None, None, None)
-
-
-_fused_interaction.defvjp(_fused_interaction_fwd, _fused_interaction_bwd)
-
-
-# The same on padded rows, packed inside the C++ call (`ops.interaction_padded`); the padded
-# slots come out 0, so their cotangents are dropped before the padded flax path.
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _fused_interaction_padded(static, params, agents, lanes, agent_mask, lane_mask):
-    depth = static[2]
-    blocks = [params[f"{kind}_{layer}"] for layer in range(depth) for kind in ORDER]
-    return ops_for(True).interaction_padded(blocks, agents, lanes, agent_mask, lane_mask)
-
-
-def _fused_interaction_padded_fwd(static, params, *args):
-    return _fused_interaction_padded(static, params, *args), (params, args)
-
-
-def _fused_interaction_padded_bwd(static, res, g):
-    hidden, heads, depth = static
-    params, (agents, lanes, agent_mask, lane_mask) = res
-    module = InteractionModule(hidden, heads, depth, 0.0, "iterative", kernels=True, fused=False, parent=None)
-    g = (jnp.where(agent_mask[..., None], g[0], 0.0), jnp.where(lane_mask[..., None], g[1], 0.0))
-    _, vjp = jax.vjp(lambda p, a, l: module.apply({"params": p}, a, l, agent_mask, lane_mask, True),
-                     params, agents, lanes)
-    return (*vjp(g), None, None)
-
-
-_fused_interaction_padded.defvjp(_fused_interaction_padded_fwd, _fused_interaction_padded_bwd)

@@ -3,9 +3,9 @@
 `Ops` is the record of the ops the flax modules call, in two implementations: `XLA`
 (jax.numpy) and `cpp()`, the C++ kernels of `adapt_jax.kernels` (model.cpu_kernels). A
 module picks one with `ops_for(self.kernels)`; no other file under `adapt_jax/model/`
-refers to the kernels. The C++ record also has the attention core on padded and packed rows
-and the fused inference passes (a module's whole forward pass in one call), which XLA runs
-as the modules' own flax code (`None` in `XLA`).
+refers to the kernels. The C++ record also has the attention core on padded and packed rows,
+which XLA runs as the attention module's own code (`None` in `XLA`). The fused inference
+passes (a stage's whole forward pass in one call) are not model ops: adapt_jax/inference.py.
 
 Shapes: x (..., D); h (G, n, D) packed rows of G groups with seg (G, n) their segment.
 """
@@ -67,11 +67,6 @@ class Ops:
     # C++ only (None: the module's own flax code):
     attention_core: Optional[Callable] = None  # kernels.attention_core
     ragged_attention_core: Optional[Callable] = None  # kernels.ragged_attention_core
-    attention_block: Optional[Callable] = None  # fused inference passes, not differentiable
-    interaction: Optional[Callable] = None
-    interaction_padded: Optional[Callable] = None
-    polyline_subgraph: Optional[Callable] = None
-    trajectory_decoder: Optional[Callable] = None
 
 
 XLA = Ops("xla", layer_norm_fn, _layer_norm_relu, jnp.matmul, _segment_max)
@@ -86,9 +81,7 @@ def cpp() -> Ops:
         return kernels.segment_max(h, seg, segments) if h.shape[-1] % 16 == 0 else _segment_max(h, seg, segments)
 
     return Ops("cpp", kernels.layer_norm, kernels.layer_norm_relu, kernels.matmul, segment_max,
-               kernels.attention_core, kernels.ragged_attention_core, kernels.attention_block,
-               kernels.interaction, kernels.interaction_padded, kernels.polyline_subgraph,
-               kernels.trajectory_decoder)
+               kernels.attention_core, kernels.ragged_attention_core)
 
 
 def ops_for(cpu_kernels: bool) -> Ops:

@@ -20,7 +20,6 @@ Two layouts compute the same function:
 """
 from __future__ import annotations
 
-import functools
 import math
 from typing import Optional
 
@@ -111,22 +110,17 @@ def _slab(vectors: jax.Array, columns: Optional[tuple[int, int]]):
 class PolylineSubgraph(nn.Module):
     hidden: int = 128
     depth: int = 3
-    kernels: bool = False  # C++ LayerNorms (model.cpu_kernels)
-    fused: bool = True  # with `kernels`, inference in one C++ call
+    kernels: bool = False  # C++ LayerNorms and segment max (model.cpu_kernels)
 
     def setup(self):
         self.layers = [MLP(self.hidden // 2, kernels=self.kernels) for _ in range(self.depth)]
 
     def __call__(self, vectors: jax.Array, mask: jax.Array, pack: Optional[Pack] = None,
-                 columns: Optional[tuple[int, int]] = None, inference: bool = False) -> jax.Array:
+                 columns: Optional[tuple[int, int]] = None) -> jax.Array:
         """vectors (..., P, V, F), mask (..., P, V) bool -> features (..., P, hidden).
         `columns` [start, stop): the only columns of the 128-wide layout that may be nonzero;
         the first layer reads just those (model.input_columns), from 128-wide vectors or from
-        vectors that hold only them (F = stop - start). `inference` with `kernels` and a pack:
-        the forward pass in one C++ call (`ops.polyline_subgraph`)."""
-        if (pack is not None and inference and self.kernels and self.fused and not self.is_initializing()
-                and self.hidden % 32 == 0):
-            return _fused_subgraph((self.hidden, self.depth, *pack, columns), self.variables["params"], vectors, mask)
+        vectors that hold only them (F = stop - start)."""
         if pack is not None:
             return self._packed(vectors, mask, *pack, columns)
         parts = (_slab(vectors, columns),)
@@ -170,28 +164,3 @@ def _pack_vectors(vectors, mask, G: int, n: int, columns):
     x = jnp.take_along_axis(vectors.reshape(G, S * V, F)[..., lo:hi], idx[..., None], axis=1, mode="clip")
     return x, jax.lax.div(idx.astype(jnp.int32), jnp.int32(V)), S  # idx >= 0: no floor-division fix-ups
 
-
-# Inference (model.cpu_kernels): the packed forward in one C++ call, differentiated through
-# the module's own packed path.
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _fused_subgraph(static, params, vectors, mask):
-    hidden, _, G, _, columns = static
-    *_, V, F = vectors.shape
-    out = ops_for(True).polyline_subgraph(params, vectors.reshape(G, -1, V, F), mask.reshape(G, -1, V), hidden,
-                                          held_columns(F, columns), columns[0] if columns else 0)  # (G, S, hidden)
-    return out.reshape(*vectors.shape[:-2], hidden)
-
-
-def _fused_subgraph_fwd(static, params, vectors, mask):
-    return _fused_subgraph(static, params, vectors, mask), (params, vectors, mask)
-
-
-def _fused_subgraph_bwd(static, res, g):
-    hidden, depth, G, n, columns = static
-    params, vectors, mask = res
-    module = PolylineSubgraph(hidden, depth, kernels=True, fused=False, parent=None)
-    _, vjp = jax.vjp(lambda p, v: module.apply({"params": p}, v, mask, (G, n), columns), params, vectors)
-    return (*vjp(g), None)
-
-
-_fused_subgraph.defvjp(_fused_subgraph_fwd, _fused_subgraph_bwd)
