@@ -252,6 +252,7 @@ def cmd_eval(args) -> int:
 
     from adapt_jax.checkpoint import restore_for_inference
     from adapt_jax.evaluate import evaluate, format_table
+    from adapt_jax.input_pipeline import PackPlan
     from adapt_jax.train import (Subset, _clean, _step_key, batch_putter, bucket_spec, build_datasets,
                                  check_batch_size, compiled_steps, eval_batches, make_mesh, reads_narrow,
                                  replicate)
@@ -285,6 +286,7 @@ def cmd_eval(args) -> int:
     t0 = time.perf_counter()
     model_cfg, kernels_off = resolve_cpu_kernels(cfg.model)
     step = compiled_steps(model_cfg, _step_key(cfg.train), mesh).eval_step
+    step = step.with_plan(PackPlan.of(scenes, bucket_spec(cfg.data), step, batch_size))
     with eval_batches(scenes, batch_size, bucket_spec(cfg.data), reads_narrow(cfg.model)) as batches:
         res = evaluate(step, replicate(variables, mesh), batches, multi_agent=cfg.train.multi_agent,
                        put=batch_putter(mesh))
@@ -316,6 +318,7 @@ def cmd_predict(args) -> int:
     from adapt_jax.checkpoint import restore_for_inference
     from adapt_jax.data import batches as make_batches
     from adapt_jax.evaluate import Example, make_predict_step
+    from adapt_jax.input_pipeline import PackPlan
     from adapt_jax.loss import scored_mask
     from adapt_jax.model.adapt import ADAPT, resolve_cpu_kernels
     from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, replicate
@@ -335,6 +338,7 @@ def cmd_predict(args) -> int:
     mesh = make_mesh()  # the batch sharded over the devices, like eval
     check_batch_size(args.batch_size, mesh, "--batch-size")
     step = make_predict_step(ADAPT(resolve_cpu_kernels(cfg.model)[0]), mesh)
+    step = step.with_plan(PackPlan.of(scenes, bucket_spec(cfg.data), step, args.batch_size))
     variables, put = replicate(variables, mesh), batch_putter(mesh)
     multi = cfg.train.multi_agent
     rows: dict[str, list] = {k: [] for k in ("scene_index", "agent_id", "scored", "is_focal",

@@ -162,3 +162,91 @@ def eval_batches(dataset: Sequence[VectorizedScene], batch_size: int, spec: Buck
 def reads_narrow(model_cfg) -> bool:
     """Whether batches for this model can be narrow (it reads only the official columns)."""
     return model_cfg.input_columns == "official"
+
+
+# --------------------------------------------------------------------------- pack budgets
+
+PACK_MARGIN = 3.0  # standard deviations of a group's total above its mean
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PackPlan:
+    """The packing budgets of a run, one per padded batch shape, fixed from its dataset.
+
+    Per scene, `scene_counts` (real agent vectors, lane vectors, agents, lanes). A group of
+    a batch (one device's share of one microbatch) holds k = B / (G·M) scenes; for the scenes
+    that fit the batch shape, with per-scene mean μ and deviation σ, each budget is
+
+        k·μ + PACK_MARGIN·σ·spread,   spread = √B / (G·M) + 1   (balanced batches)
+                                      spread = √k               (otherwise)
+
+    rounded up with `round_up_budget` and capped at the group's padded size. Balanced
+    batches (`data.batching.balance_order`) even their groups out, so a group is near the
+    batch's total over G·M, whose deviation is √B·σ / (G·M); the extra σ covers what the
+    greedy placement leaves uneven. A batch that needs more than its shape's budget runs
+    with its own need (one more compilation) and a warning says so. Nothing here changes
+    during a run: a resumed run packs every batch as the uninterrupted one did.
+    """
+
+    counts: np.ndarray  # (N, 4) float64
+    shapes: np.ndarray  # (N, 4) int64: each scene's own bucket (A, Va, L, Vl)
+    batch_size: int
+    groups: int = 1
+    microbatches: int = 1
+    rows: bool = False
+    balanced: bool = False
+    margin: float = PACK_MARGIN
+    _planned: dict = dataclasses.field(default_factory=dict, init=False, repr=False)  # memo of `planned`
+    _warned: set = dataclasses.field(default_factory=set, init=False, repr=False)
+
+    @classmethod
+    def of(cls, dataset: Sequence[VectorizedScene], spec: Optional[BucketSpec], step, batch_size: int,
+           balanced: bool = False) -> Optional["PackPlan"]:
+        """The plan of `step` (a `PackedStep`) over `dataset`; None when the step does not pack."""
+        if not getattr(step, "enabled", False) or len(dataset) == 0:
+            return None
+        from adapt_jax.data.batching import scene_counts, scene_shape
+
+        counts = np.stack([scene_counts(dataset[i]) for i in range(len(dataset))])
+        shapes = []
+        for i in range(len(dataset)):
+            s = scene_shape(dataset[i], spec)
+            shapes.append((s["A"], s["Va"], s["L"], s["Vl"]))
+        return cls(counts, np.asarray(shapes, np.int64), int(batch_size), step.groups, step.microbatches,
+                   step.rows, balanced)
+
+    def planned(self, shape: tuple[int, int, int, int]):
+        """The budget (`PackBudget`) of batches of padded shape (A, Va, L, Vl)."""
+        from adapt_jax.model.adapt import PackBudget
+        from adapt_jax.model.subgraph import round_up_budget
+
+        shape = tuple(int(x) for x in shape)
+        if shape in self._planned:
+            return self._planned[shape]
+        A, Va, L, Vl = shape
+        fits = np.all(self.shapes <= np.asarray(shape), axis=1)
+        c = self.counts[fits] if fits.any() else self.counts
+        mu, sd = c.mean(axis=0), c.std(axis=0)
+        G, M, B = self.groups, self.microbatches, self.batch_size
+        k = B / (G * M)
+        spread = np.sqrt(B) / (G * M) + 1.0 if self.balanced else np.sqrt(k)
+        dense = np.array([A * Va, L * Vl, A, L]) * (B // (G * M))
+        n = [min(round_up_budget(int(np.ceil(x))), int(d)) for x, d in zip(k * mu + self.margin * sd * spread, dense)]
+        packs = [(G, v) for v in n]
+        self._planned[shape] = PackBudget(*packs) if self.rows else PackBudget(*packs[:2])
+        return self._planned[shape]
+
+    def budget(self, batch, need):
+        """The budget for `batch`, whose own need is `need`: its shape's, or, when the batch
+        needs more, the larger of the two."""
+        shape = (*np.shape(batch.agent_vector_mask)[-2:], *np.shape(batch.lane_vector_mask)[-2:])
+        plan = self.planned(shape)
+        if all(p is None or q[1] <= p[1] for p, q in zip(plan, need) if q is not None):
+            return plan
+        merged = need.merge(plan)
+        if (shape, merged) not in self._warned:
+            self._warned.add((shape, merged))
+            warnings.warn(f"a batch of shape (A, Va, L, Vl) = {shape} needs pack budgets {tuple(need)}, above "
+                          f"{tuple(plan)} planned from the dataset: it runs with {tuple(merged)} (one more "
+                          "compilation)", stacklevel=2)
+        return merged

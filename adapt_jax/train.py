@@ -58,7 +58,7 @@ from adapt_jax.evaluate import EvalResult, evaluate, make_eval_step
 # The input pipeline and the device helpers live in their own modules; their names are
 # also reachable from here (adapt_jax.train.build_datasets, ...).
 from adapt_jax.input_pipeline import (Subset, _is_val, _split, _vectorized, bucket_spec,  # noqa: F401
-                                      build_datasets, eval_batches, make_augment, reads_narrow,
+                                      PackPlan, build_datasets, eval_batches, make_augment, reads_narrow,
                                       vectorize_options)
 from adapt_jax.loss import adapt_loss, loss_mask
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep, resolve_cpu_kernels
@@ -454,19 +454,13 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     clock = LoopClock()
     prior = dict(wall_s=0.0, data_prep_s=0.0)  # what earlier processes of a resumed run spent
     window: list[dict] = []  # training metrics since the last log record
-    step_fn.set_floor(None)  # the packing budgets of this run (restored on resume)
-    if not resuming:
-        _warm_pack_floor(step_fn, lambda: PrefetchIterator(
-            train_ds, tc.batch_size, spec, seed=tc.seed, shuffle=True, drop_last=drop_last,
-            augment=make_augment(dc), prefetch=0, balance=balance, narrow=narrow))
-    if len(val_ds):
-        _warm_pack_floor(eval_step, lambda: (b for b, _ in eval_batches(val_ds, tc.batch_size, spec, narrow)),
-                         limit=None)
+    # the packing budgets, one per batch shape, from the datasets (the same on resume)
+    step_fn = step_fn.with_plan(PackPlan.of(train_ds, spec, step_fn, tc.batch_size, balanced=balance is not None))
+    eval_step = eval_step.with_plan(PackPlan.of(val_ds, spec, eval_step, tc.batch_size))
     if resuming:
         say(f"resuming from step {ckpt.latest_step()} of {tc.num_steps} in {workdir}")
         state, meta = ckpt.restore(state)
         it.restore(meta["data"])
-        step_fn.set_floor(meta.get("pack_floor"))
         best = meta.get("best")
         elapsed0 = float(meta.get("elapsed_s", 0.0))
         prior = dict(wall_s=float(meta.get("wall_s", 0.0)), data_prep_s=float(meta.get("data_prep_s", 0.0)))
@@ -489,7 +483,6 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
 
     def meta() -> dict:
         return dict(step=step, rng=np.asarray(jax.device_get(state.rng)).tolist(), data=it.state(),
-                    pack_floor=step_fn.floor(),
                     val=_clean(last_val), best=best, best_metric=tc.best_metric, window=window,
                     elapsed_s=elapsed0 + time.perf_counter() - t_start, clock=clock.state(),
                     wall_s=prior["wall_s"] + time.perf_counter() - t_wall,
@@ -621,24 +614,6 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
         it.close()
         ckpt.close()
         log.close()
-
-
-def _warm_pack_floor(step: PackedStep, make_batches: Callable[[], Any], limit: Optional[int] = 64) -> None:
-    """Raises `step`'s packing budgets to what the first `limit` batches (all if None) of
-    `make_batches()` need, so that a run compiles once or twice instead of once per new
-    high-water mark (~25 s each here). Deterministic: the batches are the run's own."""
-    if not step.enabled:
-        return
-    it = make_batches()
-    try:
-        for i, batch in enumerate(it):
-            if limit is not None and i >= limit:
-                break
-            step.pack_for(batch)
-    finally:
-        close = getattr(it, "close", None)
-        if close is not None:
-            close()
 
 
 def _maybe_save_best(ckpt, state: TrainState, val: dict, best: Optional[float], tc: TrainConfig,

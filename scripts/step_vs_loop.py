@@ -31,6 +31,7 @@ import jax  # noqa: E402
 
 from adapt_jax.config import load_config  # noqa: E402
 from adapt_jax.data import PrefetchIterator  # noqa: E402
+from adapt_jax.input_pipeline import PackPlan  # noqa: E402
 from adapt_jax.model.adapt import resolve_cpu_kernels  # noqa: E402
 from adapt_jax.train import (_step_key, batch_putter, bucket_spec, build_datasets, compiled_steps,  # noqa: E402
                              init_state, make_augment, make_mesh, reads_narrow)
@@ -52,18 +53,19 @@ def main(argv=None) -> int:
     train_ds, _ = build_datasets(dc, progress=True)
     model_cfg, off = resolve_cpu_kernels(cfg.model)
     steps = compiled_steps(model_cfg, _step_key(tc), mesh)
-    step_fn = steps.train_step
+    balance = steps.train_step.slot_groups(tc.batch_size)
+    plan = PackPlan.of(train_ds, bucket_spec(dc), steps.train_step, tc.batch_size, balanced=balance is not None)
+    step_fn = steps.train_step.with_plan(plan)  # the loop's budgets
     state = init_state(steps.model, steps.tx, tc.seed, mesh, steps.init)
     put = batch_putter(mesh)
 
     def iterator():
         return PrefetchIterator(train_ds, tc.batch_size, bucket_spec(dc), seed=tc.seed, shuffle=True,
                                 drop_last=True, augment=make_augment(dc), prefetch=dc.prefetch,
-                                balance=step_fn.slot_groups(tc.batch_size), narrow=reads_narrow(cfg.model))
+                                balance=balance, narrow=reads_narrow(cfg.model))
 
     with iterator() as it:  # batch 0 starts the loop untimed; batches 1..N are timed
         host = [next(it) for _ in range(args.batches + 1)]
-    packs = [step_fn.pack_for(b) for b in host]  # raise the budgets to all of them first
     packs = [step_fn.pack_for(b) for b in host][1:]
     device = [put(b) for b in host[1:]]
     print(f"compiling ({len(set(map(str, packs)))} program(s)) ...", file=sys.stderr)

@@ -1,5 +1,7 @@
 """The speed-ups compute the same function: the hand-written LayerNorm VJP, the hashed
 dropout mask, and the packed subgraphs (real vectors only) against the dense layout."""
+import warnings
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -154,39 +156,80 @@ def test_packed_step_computes_its_budget_from_the_batch():
     assert PackedStep(lambda b, pack: pack, enabled=False)(batch) is None
 
 
-def test_packed_step_budget_only_grows_and_its_floor_round_trips():
+def test_packed_step_without_a_plan_packs_each_batch_by_its_own_need():
     big = random_batch(np.random.default_rng(4), [(6, 9), (5, 8)], Va=9, Vl=9)
     small = random_batch(np.random.default_rng(5), [(1, 1), (1, 1)], pad=(5, 0, 8, 0), Va=9, Vl=9)
     assert small.shape == big.shape and PackBudget.of(small) != PackBudget.of(big)
     step = PackedStep(lambda b, pack: pack)
-    assert step(big) == PackBudget.of(big)
-    assert step(small) == PackBudget.of(big)  # same padded shape: the high-water mark holds
-    other = PackedStep(lambda b, pack: pack)
-    other.set_floor(step.floor())
-    assert other(small) == PackBudget.of(big)
-    other.set_floor(None)
-    assert other(small) == PackBudget.of(small)
-
-
-def test_row_budgets_merge_round_trip_and_read_old_floors():
-    big = random_batch(np.random.default_rng(4), [(6, 9), (5, 8)], Va=9, Vl=9)
-    small = random_batch(np.random.default_rng(5), [(1, 1), (1, 1)], pad=(5, 0, 8, 0), Va=9, Vl=9)
+    assert step(big) == PackBudget.of(big) and step(small) == PackBudget.of(small)  # no state between calls
     rows = PackBudget.of(big, rows=True)
     assert rows[:2] == PackBudget.of(big)[:2] and rows.agent_rows[0] == 1
     assert rows.agent_rows[1] >= 11 and rows.lane_rows[1] >= 17  # the batch's real agents and lanes
     assert PackBudget.of(big, 2, rows=True).per_device().lane_rows == (1, PackBudget.of(big, 2, rows=True).lane_rows[1])
-    step = PackedStep(lambda b, pack: pack, rows=True)
-    assert step(big) == rows and step(small) == rows  # the high-water mark holds the row budgets too
-    other = PackedStep(lambda b, pack: pack, rows=True)
-    other.set_floor(step.floor())
-    assert other(small) == rows
-    plain = PackedStep(lambda b, pack: pack)
-    plain.set_floor(step.floor())  # a floor with row budgets, read by a step without them
-    assert plain(small) == PackBudget.of(big)
-    old = [[k, packs[:2]] for k, packs in step.floor()]  # a checkpoint's floor from before row budgets
-    other.set_floor(old)
-    assert other(small) == PackBudget.of(big)._replace(agent_rows=PackBudget.of(small, rows=True).agent_rows,
-                                                       lane_rows=PackBudget.of(small, rows=True).lane_rows)
+    assert PackedStep(lambda b, pack: pack, rows=True)(big) == rows
+
+
+def _vectorized_scenes(n: int, seed: int = 0):
+    from adapt_jax import data
+
+    return [data.vectorize(s, frame="scene") for s in data.load("synthetic", num_scenes=n, seed=seed)]
+
+
+@pytest.mark.parametrize("groups, microbatches, rows", [(2, 2, True), (1, 1, False)])
+def test_pack_plan_gives_each_batch_shape_one_budget_that_holds_its_batches(groups, microbatches, rows):
+    # the training pipeline's batches over 3 epochs (balanced when there are several groups):
+    # every batch of a shape gets that shape's budget, which holds its need, is at least the
+    # mean group's count and at most the padded group
+    from adapt_jax.data import BucketSpec, PrefetchIterator
+    from adapt_jax.data.batching import scene_counts
+    from adapt_jax.input_pipeline import PackPlan
+
+    ds = _vectorized_scenes(60)
+    spec, B = BucketSpec(), 8
+    step = PackedStep(lambda b, pack: pack, groups=groups, microbatches=microbatches, rows=rows)
+    balance = step.slot_groups(B)
+    plan = PackPlan.of(ds, spec, step, B, balanced=balance is not None)
+    planned = step.with_plan(plan)
+    mean = np.mean([scene_counts(vs) for vs in ds], axis=0) * B / (groups * microbatches)
+    seen: dict = {}
+    with PrefetchIterator(ds, B, spec, seed=1, drop_last=True, epochs=3, balance=balance) as it:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no batch above its budget
+            for batch in it:
+                got, need = planned(batch), PackBudget.of(batch, groups, microbatches, rows)
+                shape = batch.shape
+                key = (shape["A"], shape["Va"], shape["L"], shape["Vl"])
+                assert seen.setdefault(key, got) == got
+                got, need = [g for g in got if g is not None], [n for n in need if n is not None]
+                assert all(n[1] <= g[1] for n, g in zip(need, got)) and len(got) == (4 if rows else 2)
+                dense = np.array([shape["A"] * shape["Va"], shape["L"] * shape["Vl"], shape["A"], shape["L"]])
+                dense = dense * B // (groups * microbatches)
+                n = np.array([g[1] for g in got])
+                assert np.all(n <= dense[:len(n)]) and np.all((n >= mean[:len(n)]) | (n == dense[:len(n)]))
+                assert all(g[0] == groups for g in got)
+    assert seen
+    assert PackPlan.of(ds, spec, PackedStep(lambda b, pack: pack, enabled=False), B) is None
+
+
+def test_a_batch_above_its_planned_budget_runs_with_its_own_need_and_warns_once():
+    import dataclasses
+
+    from adapt_jax.data import BucketSpec, collate
+    from adapt_jax.input_pipeline import PackPlan
+
+    ds = _vectorized_scenes(20, seed=3)
+    step = PackedStep(lambda b, pack: pack)
+    plan = dataclasses.replace(PackPlan.of(ds, BucketSpec(), step, 4), margin=-3.0)  # budgets below the mean
+    batch = collate(sorted(ds, key=lambda vs: -int(vs.agent_vector_mask.sum()))[:4], BucketSpec())
+    need = PackBudget.of(batch)
+    with pytest.warns(UserWarning, match="planned from the dataset"):
+        got = step.with_plan(plan)(batch)
+    shape = batch.shape
+    assert got == need.merge(plan.planned((shape["A"], shape["Va"], shape["L"], shape["Vl"])))
+    assert got[0][1] == need[0][1] or got[1][1] == need[1][1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert step.with_plan(plan)(batch) == got  # warned once
 
 
 def _loss_and_grads(model, variables, batch, pack):

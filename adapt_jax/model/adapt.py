@@ -107,31 +107,29 @@ _AUTO = object()
 
 class PackedStep:
     """A jitted `fn(*args, pack)` (pack static, last) called as `step(*args)`: the pack is
-    computed from the last argument (the batch; host numpy preferred) unless given with
-    `pack=`. `groups`: the devices the batch is sharded on; `microbatches`: the slices the
-    step runs the model on one after another; `enabled=False` runs dense.
+    `pack_for(args[-1])` (the batch; host numpy preferred) unless given with `pack=`.
+    `groups`: the devices the batch is sharded on; `microbatches`: the slices the step runs
+    the model on one after another; `enabled=False` runs dense; `rows`: also the
+    interaction's row budgets (a model with cpu_kernels).
 
-    Each distinct pack is a compilation, so per padded batch shape the budget only grows: it
-    is the elementwise max of this batch's need and every earlier one's (a high-water mark,
-    saved with training checkpoints through `floor` / `set_floor` so that a resumed run uses
-    the budgets the uninterrupted one would)."""
+    Each distinct pack is a compilation. `plan` (`adapt_jax.input_pipeline.PackPlan`, see
+    `with_plan`) fixes one budget per padded batch shape from a dataset's statistics;
+    without one, each batch gets its own need (`PackBudget.of`)."""
 
     def __init__(self, fn: Callable, groups: int = 1, enabled: bool = True, microbatches: int = 1,
-                 rows: bool = False):
+                 rows: bool = False, plan: Any = None):
         self.fn, self.groups, self.enabled, self.microbatches = fn, groups, enabled, microbatches
-        self.rows = rows  # also the interaction's row budgets (a model with cpu_kernels)
-        self._floor: dict[tuple, PackBudget] = {}
+        self.rows, self.plan = rows, plan
+
+    def with_plan(self, plan: Any) -> "PackedStep":
+        """This step (the same jitted function and compilations) with `plan`'s budgets."""
+        return PackedStep(self.fn, self.groups, self.enabled, self.microbatches, self.rows, plan)
 
     def pack_for(self, batch: Batch) -> Optional[PackBudget]:
         if not self.enabled:
             return None
         need = PackBudget.of(batch, self.groups, self.microbatches, self.rows)
-        key = tuple(batch.agent_vector_mask.shape) + tuple(batch.lane_vector_mask.shape)
-        old = self._floor.get(key)
-        if old is not None:
-            need = need.merge(old if self.rows else PackBudget(old.agents, old.lanes))
-        self._floor[key] = need
-        return need
+        return need if self.plan is None else self.plan.budget(batch, need)
 
     def slot_groups(self, batch_size: int) -> Optional[np.ndarray]:
         """(B,) the pack group of each slot of a batch (`subgraph.slot_groups`), for
@@ -139,14 +137,6 @@ class PackedStep:
         if not self.enabled or self.groups * self.microbatches == 1:
             return None
         return slot_groups(batch_size, self.groups, self.microbatches)
-
-    def floor(self) -> list:
-        """The high-water marks as JSON-able [[shape...], [[G, n], [G, n], ...]] pairs (the
-        row budgets, when present, after the vector budgets)."""
-        return [[list(k), [list(p) for p in v if p is not None]] for k, v in sorted(self._floor.items())]
-
-    def set_floor(self, floor: Optional[list]) -> None:
-        self._floor = {tuple(k): PackBudget(*(tuple(p) for p in packs)) for k, packs in (floor or [])}
 
     def __call__(self, *args, pack: Any = _AUTO):
         return self.fn(*args, self.pack_for(args[-1]) if pack is _AUTO else pack)

@@ -1,0 +1,108 @@
+"""What the data-derived packing budgets cost: the train step with each shape's budget from
+`input_pipeline.PackPlan` against the tightest budget one compilation per shape can have,
+the largest need among the run's first batches (a budget fitted to them after the fact).
+
+    python scripts/pack_budgets.py                      # configs/interaction.py
+    python scripts/pack_budgets.py --batches 20 --rounds 5 --out results/pack_budgets.json
+
+Both run the same batches on the devices (the training iterator's first `--batches`, with
+augmentation and balancing), in alternating rounds; reports the budgets, the per-step
+medians and the median of the per-round ratios.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run from a checkout without install
+
+from adapt_jax.runtime import set_host_devices  # noqa: E402
+
+set_host_devices()  # as the command line: before JAX starts
+
+import jax  # noqa: E402
+
+from adapt_jax.config import load_config  # noqa: E402
+from adapt_jax.data import PrefetchIterator  # noqa: E402
+from adapt_jax.input_pipeline import PackPlan  # noqa: E402
+from adapt_jax.model.adapt import PackBudget, resolve_cpu_kernels  # noqa: E402
+from adapt_jax.run_log import git_commit  # noqa: E402
+from adapt_jax.train import (_step_key, batch_putter, bucket_spec, build_datasets, compiled_steps,  # noqa: E402
+                             init_state, make_augment, make_mesh, reads_narrow)
+
+
+def _shape(batch) -> tuple:
+    s = batch.shape
+    return s["A"], s["Va"], s["L"], s["Vl"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="interaction", help="config name or file (default: interaction)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, as for adapt-jax train")
+    ap.add_argument("--batches", type=int, default=20, help="timed steps per round (default 20)")
+    ap.add_argument("--fit", type=int, default=64, help="batches the fitted budget holds (default 64)")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds of each (default 5)")
+    ap.add_argument("--out", help="write the result as JSON here")
+    args = ap.parse_args(argv)
+
+    cfg = load_config(args.config, args.overrides)
+    tc, dc = cfg.train, cfg.data
+    mesh = make_mesh()
+    train_ds, _ = build_datasets(dc, progress=True)
+    model_cfg, _ = resolve_cpu_kernels(cfg.model)
+    steps = compiled_steps(model_cfg, _step_key(tc), mesh)
+    balance = steps.train_step.slot_groups(tc.batch_size)
+    plan = PackPlan.of(train_ds, bucket_spec(dc), steps.train_step, tc.batch_size, balanced=balance is not None)
+    step_fn = steps.train_step.with_plan(plan)
+    with PrefetchIterator(train_ds, tc.batch_size, bucket_spec(dc), seed=tc.seed, shuffle=True, drop_last=True,
+                          augment=make_augment(dc), prefetch=dc.prefetch, balance=balance,
+                          narrow=reads_narrow(cfg.model)) as it:
+        host = [next(it) for _ in range(max(args.fit, args.batches))]
+    needs: dict[tuple, PackBudget] = {}
+    for b in host[: args.fit]:
+        need = steps.train_step.pack_for(b)  # no plan: the batch's own need
+        needs[_shape(b)] = functools.reduce(PackBudget.merge, [need] + ([needs[_shape(b)]] if _shape(b) in needs else []))
+    timed = [b for b in host[: args.batches] if _shape(b) in needs]
+    put = batch_putter(mesh)
+    device = [put(b) for b in timed]
+    schemes = {"plan": [step_fn.pack_for(b) for b in timed], "fitted": [needs[_shape(b)] for b in timed]}
+    state = init_state(steps.model, steps.tx, tc.seed, mesh, steps.init)
+    for packs in schemes.values():  # every program compiled before timing
+        for b, p in zip(device, packs):
+            state, m = step_fn(state, b, pack=p)
+            jax.device_get(m)
+    times: dict[str, list] = {k: [] for k in schemes}
+    for r in range(args.rounds):
+        for name in (("plan", "fitted") if r % 2 == 0 else ("fitted", "plan")):
+            t0 = time.perf_counter()
+            for b, p in zip(device, schemes[name]):
+                state, m = step_fn(state, b, pack=p)
+                jax.device_get(m)
+            times[name].append((time.perf_counter() - t0) / len(device))
+        print(f"round {r + 1}: plan {times['plan'][-1]:.3f} s, fitted {times['fitted'][-1]:.3f} s", file=sys.stderr)
+    ratios = [p / f for p, f in zip(times["plan"], times["fitted"])]
+    shapes = sorted({_shape(b) for b in timed})
+    out = dict(config=args.config, overrides=args.overrides, batch_size=tc.batch_size,
+               devices=int(mesh.devices.size), microbatches=tc.batch_size // (tc.microbatch_size or tc.batch_size),
+               cpu_kernels=bool(model_cfg.cpu_kernels), batches=len(timed), fit_batches=args.fit, rounds=args.rounds,
+               budgets={str(s): dict(plan=[list(p) for p in plan.planned(s) if p is not None],
+                                     fitted=[list(p) for p in needs[s] if p is not None]) for s in shapes},
+               plan_s=statistics.median(times["plan"]), fitted_s=statistics.median(times["fitted"]),
+               ratio=statistics.median(ratios), ratio_range=[min(ratios), max(ratios)], rounds_s=times,
+               commit=git_commit(), date=time.strftime("%Y-%m-%d"))
+    print(json.dumps({k: out[k] for k in ("budgets", "plan_s", "fitted_s", "ratio", "ratio_range")}, indent=1))
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
