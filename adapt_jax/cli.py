@@ -321,7 +321,7 @@ def cmd_predict(args) -> int:
     from adapt_jax.input_pipeline import PackPlan
     from adapt_jax.loss import scored_mask
     from adapt_jax.model.adapt import ADAPT, resolve_cpu_kernels
-    from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, replicate
+    from adapt_jax.train import batch_putter, bucket_spec, check_batch_size, make_mesh, reads_narrow, replicate
 
     source = _data_source(args)
     if source is None:
@@ -345,7 +345,8 @@ def cmd_predict(args) -> int:
                                               "trajectories", "probabilities")}
     scene_info: dict[str, list] = {k: [] for k in ("scenario_id", "source", "origin", "rotation")}
     plotted = 0
-    for batch, group in make_batches(iter(scenes), args.batch_size, bucket_spec(cfg.data), with_scenes=True):
+    for batch, group in make_batches(iter(scenes), args.batch_size, bucket_spec(cfg.data), with_scenes=True,
+                                     narrow=reads_narrow(cfg.model)):
         traj, probs = (np.asarray(x) for x in step(variables, put(batch), pack=step.pack_for(batch)))
         scored = np.asarray(scored_mask(batch, multi))
         for i, vs in enumerate(group):

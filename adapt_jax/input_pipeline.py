@@ -166,7 +166,7 @@ def reads_narrow(model_cfg) -> bool:
 
 # --------------------------------------------------------------------------- pack budgets
 
-PACK_MARGIN = 3.0  # standard deviations of a group's total above its mean
+PACK_MARGIN = 4.0  # standard deviations of a group's count above its mean
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -177,15 +177,16 @@ class PackPlan:
     a batch (one device's share of one microbatch) holds k = B / (G·M) scenes; for the scenes
     that fit the batch shape, with per-scene mean μ and deviation σ, each budget is
 
-        k·μ + PACK_MARGIN·σ·spread,   spread = √B / (G·M) + 1   (balanced batches)
-                                      spread = √k               (otherwise)
+        k·μ + PACK_MARGIN·σ·spread,   spread = √B / (G·M)   (balanced batches)
+                                      spread = √k           (otherwise)
 
-    rounded up with `round_up_budget` and capped at the group's padded size. Balanced
-    batches (`data.batching.balance_order`) even their groups out, so a group is near the
-    batch's total over G·M, whose deviation is √B·σ / (G·M); the extra σ covers what the
-    greedy placement leaves uneven. A batch that needs more than its shape's budget runs
-    with its own need (one more compilation) and a warning says so. Nothing here changes
-    during a run: a resumed run packs every batch as the uninterrupted one did.
+    rounded up with `round_up_budget` and capped at the group's padded size and at the total
+    of the k largest scenes (no group holds more). Balanced batches
+    (`data.batching.balance_order`) even their groups out, so that a group holds about the
+    batch's total over G·M, whose deviation is √B·σ / (G·M). A batch that holds more than
+    its shape's budget runs with its own (one more compilation) and a warning says so.
+    Nothing here changes during a run: a resumed run packs every batch as the uninterrupted
+    one did.
     """
 
     counts: np.ndarray  # (N, 4) float64
@@ -229,24 +230,30 @@ class PackPlan:
         mu, sd = c.mean(axis=0), c.std(axis=0)
         G, M, B = self.groups, self.microbatches, self.batch_size
         k = B / (G * M)
-        spread = np.sqrt(B) / (G * M) + 1.0 if self.balanced else np.sqrt(k)
+        spread = np.sqrt(B) / (G * M) if self.balanced else np.sqrt(k)
         dense = np.array([A * Va, L * Vl, A, L]) * (B // (G * M))
-        n = [min(round_up_budget(int(np.ceil(x))), int(d)) for x, d in zip(k * mu + self.margin * sd * spread, dense)]
+        worst = -np.sort(-c, axis=0)[: B // (G * M)].sum(axis=0)  # the k largest scenes together
+        n = [int(min(round_up_budget(int(np.ceil(x))), d, max(w, 1)))
+             for x, d, w in zip(k * mu + self.margin * sd * spread, dense, worst)]
         packs = [(G, v) for v in n]
         self._planned[shape] = PackBudget(*packs) if self.rows else PackBudget(*packs[:2])
         return self._planned[shape]
 
-    def budget(self, batch, need):
-        """The budget for `batch`, whose own need is `need`: its shape's, or, when the batch
-        needs more, the larger of the two."""
+    def budget(self, batch):
+        """The budget for `batch` (host numpy): its shape's, or, when the batch holds more
+        than that, the larger of it and the batch's own (`PackBudget.of`)."""
+        from adapt_jax.model.adapt import PackBudget
+
         shape = (*np.shape(batch.agent_vector_mask)[-2:], *np.shape(batch.lane_vector_mask)[-2:])
         plan = self.planned(shape)
-        if all(p is None or q[1] <= p[1] for p, q in zip(plan, need) if q is not None):
+        exact = PackBudget.of(batch, self.groups, self.microbatches, self.rows, rounded=False)
+        if all(p is None or q[1] <= p[1] for p, q in zip(plan, exact) if q is not None):
             return plan
-        merged = need.merge(plan)
+        merged = PackBudget.of(batch, self.groups, self.microbatches, self.rows).merge(plan)
         if (shape, merged) not in self._warned:
             self._warned.add((shape, merged))
-            warnings.warn(f"a batch of shape (A, Va, L, Vl) = {shape} needs pack budgets {tuple(need)}, above "
-                          f"{tuple(plan)} planned from the dataset: it runs with {tuple(merged)} (one more "
-                          "compilation)", stacklevel=2)
+            ns = lambda b: tuple(p[1] for p in b if p is not None)  # noqa: E731
+            warnings.warn(f"a batch of shape (A, Va, L, Vl) = {shape} holds {ns(exact)} agent vectors, lane "
+                          f"vectors(, agents, lanes) in a group, above the pack budgets {ns(plan)} planned from "
+                          f"the dataset: it runs with {ns(merged)} (one more compilation)", stacklevel=3)
         return merged

@@ -356,8 +356,8 @@ def official_mapping(scene: SceneDict) -> dict[str, Any]:
 class JaxSystem:
     """The flax model through the project's own steps: `train.make_train_step` (jitted,
     state donated, data-parallel over every local device, the gradient accumulated over
-    microbatches of `microbatch` scenes) and a jitted forward that runs a batch in the same
-    microbatches (`jax.lax.map`), sharded over the devices when the batch divides."""
+    microbatches of `microbatch` scenes) and the predictor of `adapt-jax predict`
+    (`evaluate.make_predict_step`), sharded over the devices when the batch divides."""
 
     name = "jax"
 
@@ -386,7 +386,7 @@ class JaxSystem:
         self.devices = self.mesh.devices.size
         self._loss = adapt_loss
         self._steps: dict[tuple, Any] = {}
-        self._forwards: dict[tuple, Any] = {}
+        self._predictors: dict[int, Any] = {}
         self._compiled: dict[tuple, Any] = {}
         self._step_compiled: dict[tuple, Any] = {}
 
@@ -442,34 +442,6 @@ class JaxSystem:
                                                microbatches=micro).fn
         return self._steps[key]
 
-    def _forward(self, batch_size: int):
-        devices, micro = self.layout(batch_size)
-        if (devices, micro) not in self._forwards:
-            jax = self.jax
-            from adapt_jax.train import merge_microbatches, microbatch
-
-            def forward(params, batch, pack):
-                apply = lambda b: self.model.apply({"params": params}, b, deterministic=True, pack=pack)  # noqa: E731
-                if micro == 1:
-                    return apply(batch)
-                # microbatch j sliced inside the loop: no transposed copy of the whole batch
-                j = jax.numpy.arange(micro)
-                return merge_microbatches(jax.lax.map(lambda j: apply(microbatch(batch, j, micro)), j))
-
-            repl, data = self._sharding(devices)
-            if repl is not None and self.config.cpu_kernels:  # each device its rows (adapt_jax.kernels)
-                from jax.sharding import PartitionSpec as P
-
-                whole = forward
-
-                def forward(params, batch, pack):
-                    return jax.shard_map(lambda p, b: whole(p, b, pack and pack.per_device()), mesh=self.mesh,
-                                         in_specs=(P(), P("data")), out_specs=P("data"), check_vma=False)(params, batch)
-
-            shard = {} if repl is None else dict(in_shardings=(repl, data))
-            self._forwards[(devices, micro)] = jax.jit(forward, static_argnums=2, **shard)
-        return self._forwards[(devices, micro)]
-
     def put(self, batch: Batch) -> Batch:
         data = self._sharding(self.layout(batch.shape["B"])[0])[1]
         return self.jax.device_put(batch, data) if data is not None else self.jax.device_put(batch)
@@ -484,11 +456,9 @@ class JaxSystem:
         return official.collate(scenes, pad_to=pad, narrow=True)
 
     def feed(self, batch: Batch) -> Batch:
-        """`batch` as a timed prediction hands it to the compiled forward. On one device the
-        numpy batch itself: the compiled call takes its leaves in, 1.3-1.4 ms faster for
-        a one-scene batch than `jax.device_put` of the pytree. Sharded batches: `put` (the
-        compiled call was no faster there)."""
-        return batch if self._sharding(self.layout(batch.shape["B"])[0])[1] is None else self.put(batch)
+        """`batch` as a timed prediction hands it over: the host batch (the predictor puts
+        it on the devices, as `adapt-jax predict` does)."""
+        return batch
 
     def compile(self, fn, *args) -> tuple[Any, dict[str, float]]:
         """AOT-compiles `fn` for `args` (static ones included; the compiled call takes only
@@ -559,39 +529,57 @@ class JaxSystem:
         repl = self._sharding(self.layout(batch_size)[0])[0]
         return self.params if repl is None else self.jax.device_put(self.params, repl)
 
-    def _forward_compiled(self, batch: Batch) -> tuple[Callable[[Batch], Any], dict[str, float]]:
-        """-> (a compiled forward `call(batch) -> ADAPTOutput` for batches shaped like `batch`,
-        its compile info). On one device the weights are compiled into the program as
-        constants (a predictor of fixed weights, like the torch modules holding theirs), so
-        that a call hands XLA the batch's 10 arrays instead of 284: one-scene predictions
-        took 5.22 instead of 5.43 ms, with the same outputs."""
-        B = batch.shape["B"]
-        pack = self.pack_for([batch])
-        key = (tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(batch)), pack)
+    def _predictor(self, devices: int):
+        """The predictor of `adapt-jax predict` (`evaluate.make_predict_step`): sharded over the
+        devices when the batch divides them, on one device otherwise (as the Python API)."""
+        if devices not in self._predictors:
+            from adapt_jax.evaluate import make_predict_step
+
+            self._predictors[devices] = make_predict_step(self.model, self.mesh if devices > 1 else None)
+        return self._predictors[devices]
+
+    def _predict_call(self, batch: Batch) -> tuple[Callable[[Batch], Any], dict[str, float]]:
+        """-> (a call `call(host batch) -> (trajectories, probabilities)` for batches shaped
+        like `batch`, as `adapt-jax predict` runs one: the batch's pack budget (none for the
+        fused C++ passes), the batch put on the devices, the predict step; the compile info
+        of its program). Compiled now."""
+        from adapt_jax.train import batch_putter
+
+        host = self.jax.device_get(batch)
+        B = host.shape["B"]
+        devices = self.layout(B)[0]
+        step = self._predictor(devices)
+        pack = step.pack_for(host)
+        key = (tuple((x.shape, x.dtype.name) for x in self.jax.tree_util.tree_leaves(host)), pack, devices)
         if key not in self._compiled:  # once per shape and packing budget
-            params = self._params_for(B)
-            devices, micro = self.layout(B)
-            forward = self._forward(B)
-            if devices == 1:
-                compiled, info = self.compile(self.jax.jit(lambda b: forward(params, b, pack)), batch)
-                call = compiled
-            else:
-                compiled, info = self.compile(forward, params, batch, pack)
-                call = functools.partial(compiled, params)
-            # per device, the lax.map body counted once (as for the train step)
-            self._compiled[key] = (call, dict(info, devices=devices, microbatches=micro,
-                                              flops=info["flops"] * devices * micro))
+            variables = {"params": self._params_for(B)}
+            # sharded: put as `adapt-jax predict` puts it; one device: the numpy batch itself, which
+            # the jitted step takes in faster than a `jax.device_put` of the pytree
+            put = batch_putter(self.mesh) if devices > 1 else (lambda b: b)
+            _, info = self.compile(step.fn, variables, put(host), pack)  # for its cost and memory figures
+            self.jax.block_until_ready(step(variables, put(host), pack=pack))  # the call's own compilation
+
+            def call(b: Batch):
+                return step(variables, put(b), pack=step.pack_for(b))
+
+            # XLA's cost analysis is per device
+            self._compiled[key] = (call, dict(info, devices=devices, microbatches=1, flops=info["flops"] * devices))
         return self._compiled[key]
 
     def predict_fn(self, batch: Batch) -> tuple[Callable[[Batch], Any], dict[str, float]]:
-        """A call running one forward pass on a batch shaped like `batch` (compiled now)."""
-        call, info = self._forward_compiled(batch)
-        return (lambda b: call(b).trajectories.block_until_ready()), info
+        """A call running one prediction on a host batch shaped like `batch` (compiled now)."""
+        call, info = self._predict_call(batch)
+        return (lambda b: call(b)[0].block_until_ready()), info
 
     def losses(self, batch: Batch) -> tuple[float, np.ndarray]:
-        call, _ = self._forward_compiled(batch)
-        out = call(batch)
-        return float(self._loss(out, batch, self.multi_agent)[0]), np.asarray(out.trajectories)
+        """Eval-mode loss and trajectories of `batch` (`adapt_jax.inference.forward`)."""
+        from adapt_jax import inference
+        from adapt_jax.model import PackBudget
+
+        host = self.jax.device_get(batch)
+        pack = PackBudget.of(host, 1, 1, rows=self.config.cpu_kernels) if inference.uses_pack(self.config) else None
+        out = self.jax.jit(lambda p, b: inference.forward(self.model, {"params": p}, b, pack))(self.params, host)
+        return float(self._loss(out, host, self.multi_agent)[0]), np.asarray(out.trajectories)
 
 
 class TorchSystem:
@@ -897,7 +885,7 @@ class Runner:
             _log("scaling: jax compiles")
             jax_system = self.systems["jax"]
             with concurrent.futures.ThreadPoolExecutor(2) as pool:
-                list(pool.map(lambda b: jax_system._forward_compiled(jax_system.put(b)), batches))
+                list(pool.map(jax_system._predict_call, batches))
         for n, scene, batch in zip(p.scaling_agents, scenes, batches):
             calls, _ = self._warm(f"scaling {n} agents",
                                   lambda name, s: self._scenes_to_predictions(name, s, [scene], batch), 2)
@@ -1262,13 +1250,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JAX CPU devices the JAX steps are sharded over (XLA's "
                          "--xla_force_host_platform_device_count; default 2: measured fastest on "
                          "2 cores; set before JAX starts, else the devices it has)")
-    ap.add_argument("--cpu-async-dispatch", action="store_true",
-                    help="JAX: dispatch one-device computations to XLA's thread asynchronously "
-                         "(JAX's default). By default they run inline in the calling thread, as "
-                         "torch's do: a one-scene prediction 0.2-0.7 ms faster")
+    ap.add_argument("--sync-dispatch", action="store_true",
+                    help="JAX: run one-device computations inline in the calling thread, as torch "
+                         "does (jax_cpu_enable_async_dispatch=False; a one-scene prediction 0.2-0.7 ms "
+                         "faster). Default: JAX's asynchronous dispatch, as adapt-jax runs")
     ap.add_argument("--microbatch", type=int, default=None,
-                    help="JAX: scenes per microbatch for train steps (gradient accumulation) and "
-                         "forward passes of larger batches (default 16, --quick 2; 0: whole batches)")
+                    help="JAX: scenes per microbatch for train steps (gradient accumulation; "
+                         "default 16, --quick 2; 0: whole batches)")
     ap.add_argument("--cpu-kernels", action="store_true",
                     help="JAX with model.cpu_kernels: C++ LayerNorms and attention cores (adapt_jax.kernels)")
     ap.add_argument("--head", choices=("adaptive", "static"), default="adaptive",
@@ -1323,7 +1311,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     import jax
 
-    if not args.cpu_async_dispatch:  # read when the CPU backend starts (as XLA_FLAGS)
+    if args.sync_dispatch:  # read when the CPU backend starts (as XLA_FLAGS)
         jax.config.update("jax_cpu_enable_async_dispatch", False)
     jax_devices, used_xla_flags = [str(d) for d in jax.devices()], os.environ.get("XLA_FLAGS")
     if xla_flags is None:  # the caller's environment as it was (for its later subprocesses)

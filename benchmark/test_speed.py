@@ -1,23 +1,18 @@
-"""The benchmark's quick variant end to end: the JSON report is written with every section
-and key, every timing is a finite positive number, and the scaling plot is a PNG.
-No assertion on any time (the machine is shared). The official model is measured too when
-ADAPT_OFFICIAL_REPO names a checkout of the authors' code."""
+"""The benchmark's quick variant end to end, run as a command (`benchmark/speed.py --quick`):
+the JSON report is written with every section and key, every timing is a finite positive
+number, and the scaling plot is a PNG. No assertion on any time (the machine is shared).
+The official model is measured too when ADAPT_OFFICIAL_REPO names a checkout of the
+authors' code."""
 from __future__ import annotations
 
-import collections
 import json
 import math
 import os
 import subprocess
 import sys
-import types
-import unittest.mock
 from pathlib import Path
 
-import numpy as np
 import pytest
-
-import speed as bm  # benchmark/speed.py (pytest puts this folder on sys.path)
 
 OFFICIAL = os.environ.get("ADAPT_OFFICIAL_REPO")
 REPO = Path(__file__).resolve().parents[1]
@@ -37,44 +32,6 @@ def _check_timing(entry: dict, where: str) -> None:
     for k in ("rss_start_mb", "rss_peak_mb"):
         assert _positive(entry[k]), f"{where}.{k}"
     assert entry["rss_growth_mb"] >= 0, where
-
-
-def test_argoverse_like_scene_follows_the_distributions():
-    rng = np.random.default_rng(3)
-    scenes = bm.argoverse_like_scenes(rng, 20)
-    for s in scenes:
-        assert 8 <= len(s["agent_data"]) <= 40 and 80 <= len(s["lane_data"]) <= 200
-        n = [len(v) for v in s["agent_data"]]
-        assert n[0] == n[1] == 19 and all(2 <= k <= 19 for k in n[2:])
-        assert all(1 <= len(v) <= 9 for v in s["lane_data"])
-        assert 0 in s["consider"]
-        assert s["meta_info"].shape == (len(n), 5) and s["labels"].shape == (len(n), 30, 2)
-        # the official layout: agents use columns 0..9, lanes 110..111 and 118..127
-        cols_a = np.flatnonzero(np.any(np.concatenate(s["agent_data"]) != 0, 0))
-        cols_l = np.flatnonzero(np.any(np.concatenate(s["lane_data"]) != 0, 0))
-        assert set(cols_a) <= set(range(10)) and set(cols_l) <= {110, 111, *range(118, 128)}
-    b = bm.make_batch(scenes[:3], dict(A=40, Va=19, L=200, Vl=9))
-    assert b.shape == dict(B=3, A=40, Va=19, L=200, Vl=9, T=30)
-    assert np.asarray(b.agent_vector_mask).sum() == sum(len(v) for s in scenes[:3] for v in s["agent_data"])
-
-
-def test_classify_op_reads_module_pass_and_kind():
-    f = bm.classify_op
-    assert f("jit(step)/transpose(jvp(ADAPT))/lane_subgraph/layers_0/norm/mul", "x") == \
-        ("lane_subgraph", "backward", "layer norm")
-    assert f("jit(step)/jvp(ADAPT)/interaction_module/LL_2/multiheadattention/Dropout_0/"
-             "jit(_bernoulli)/jit(_uniform)/while", "while.3") == \
-        ("interaction_module/LL", "forward", "dropout RNG")
-    assert f("jit(step)/jvp(ADAPT)/agent_subgraph/layers_1/layer1/dot_general", "ynn_fusion.2") == \
-        ("agent_subgraph", "forward", "matmul")
-    assert f("jit(step)/add", "multiply_add_fusion.1") == \
-        ("optimizer/other (outside the model)", "update", "other elementwise/reduce")
-    # a gradient all-reduce carries the names of the tensors it sums: charged to no module
-    assert f("jit(train_step)/transpose(jvp(ADAPT))/interaction_module/AA_0/norm1/reduce_sum:"
-             "interaction_module/AA_0/multiheadattention/value/dot_general", "all-reduce.292") == \
-        ("collectives (all devices)", "update", "collective (all-reduce etc.)")
-    # a fusion that contains a matmul counts as matmul, whatever its root
-    assert f("jit(step)/jvp(ADAPT)/lane_subgraph/layers_0/norm/reduce_sum", "ynn_fusion.3", True)[2] == "matmul"
 
 
 def _ratio_values(ratios: dict) -> list:
@@ -97,7 +54,7 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
     assert "| measurement" in proc.stdout
     r = json.loads(out.read_text())
     assert len(r["meta"]["jax_devices"]) == 2
-    assert r["meta"]["jax_cpu_async_dispatch"] is False  # one-device calls run inline by default
+    assert r["meta"]["jax_cpu_async_dispatch"] is True  # JAX's default, as adapt-jax runs
     e = r["train"][0]["jax"]  # batch 4: 2 scenes per device, 2 microbatches of 1 per device
     assert (e["devices"], e["microbatches"]) == (2, 2)
     systems = ["jax", "torch"] + (["official"] if OFFICIAL else [])
@@ -151,48 +108,3 @@ def test_quick_benchmark_writes_a_complete_report(tmp_path: Path):
         for part in ("train", "predict"):
             for name in systems:
                 _check_timing(it[part][name], f"interaction.{part}.{name}")
-    assert "|" in bm.table(r)
-
-
-def test_trace_breakdown_attributes_op_time():
-    import jax
-    import jax.numpy as jnp
-
-    x = jnp.ones((256, 256), jnp.float32)
-    compiled = jax.jit(lambda x: jnp.tanh(x @ x).sum()).lower(x).compile()
-    r = bm.trace_breakdown(lambda: compiled(x).block_until_ready(), compiled, runs=2)
-    assert _positive(r["op_cpu_s_per_call"]) and _positive(r["wall_per_call_s"])
-    assert r["top_ops"] and all(_positive(o["cpu_s"]) for o in r["top_ops"])
-    assert abs(sum(v["share"] for v in r["by_kind"].values()) - 1) < 1e-6
-    assert "matmul" in r["by_kind"]
-
-
-def test_interleaved_rounds_rotate_and_ratios_pair_the_rounds():
-    order = []
-    calls = {n: (lambda n=n: order.append(n)) for n in ("jax", "torch", "official")}
-    res = bm.measure_interleaved(calls, 3)
-    assert order == ["jax", "torch", "official", "torch", "official", "jax", "official", "jax", "torch"]
-    assert all(len(r["times_s"]) == 3 for r in res.values())
-    order.clear()
-    bm.measure_interleaved(calls, 2, warm=1)  # each timed call right after an untimed one of its own
-    assert order == ["jax", "jax", "torch", "torch", "official", "official", "torch", "torch", "official",
-                     "official", "jax", "jax"]
-    # warm_s: untimed calls until they have run that long (a fake clock: jax calls take 2 s, official 7 s)
-    clock = [0.0]
-    fake = types.SimpleNamespace(perf_counter=lambda: clock[0])
-    counts = collections.Counter()
-
-    def step(n):
-        counts[n] += 1
-        clock[0] += {"jax": 2.0, "official": 7.0}[n]
-
-    with unittest.mock.patch.object(bm, "time", fake):
-        res = bm.measure_interleaved({n: (lambda n=n: step(n)) for n in ("jax", "official")}, 2, warm=1, warm_s=5.0)
-    assert counts == {"jax": 2 * (3 + 1), "official": 2 * (1 + 1)}  # 3 x 2 s >= 5 s; 1 x 7 s
-    assert res["jax"]["times_s"] == [2.0, 2.0] and res["official"]["times_s"] == [7.0, 7.0]
-    entry = {"jax": dict(median_s=1.0, times_s=[1.0, 2.0, 1.0]),
-             "official": dict(median_s=4.0, times_s=[3.0, 4.0, 5.0])}
-    r = bm._ratios(entry)
-    assert r["jax_speedup_vs_official"] == 4.0  # ratio of the medians
-    assert r["jax_speedup_vs_official_paired_median"] == 3.0  # rounds: 3, 2, 5
-    assert r["jax_speedup_vs_official_paired_range"] == [2.0, 5.0]

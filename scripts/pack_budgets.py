@@ -6,8 +6,9 @@ the largest need among the run's first batches (a budget fitted to them after th
     python scripts/pack_budgets.py --batches 20 --rounds 5 --out results/pack_budgets.json
 
 Both run the same batches on the devices (the training iterator's first `--batches`, with
-augmentation and balancing), in alternating rounds; reports the budgets, the per-step
-medians and the median of the per-round ratios.
+augmentation and balancing): each batch's two steps one right after the other, in
+alternating order. Reports the budgets, the per-step medians and the median of the
+per-batch ratios with its quartiles.
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
                     help="config override, as for adapt-jax train")
     ap.add_argument("--batches", type=int, default=20, help="timed steps per round (default 20)")
     ap.add_argument("--fit", type=int, default=64, help="batches the fitted budget holds (default 64)")
-    ap.add_argument("--rounds", type=int, default=5, help="rounds of each (default 5)")
+    ap.add_argument("--rounds", type=int, default=5, help="passes over the batches (default 5)")
     ap.add_argument("--out", help="write the result as JSON here")
     args = ap.parse_args(argv)
 
@@ -80,15 +81,21 @@ def main(argv=None) -> int:
             state, m = step_fn(state, b, pack=p)
             jax.device_get(m)
     times: dict[str, list] = {k: [] for k in schemes}
+    pairs = []  # (plan / fitted) of one batch, the two steps one right after the other
     for r in range(args.rounds):
-        for name in (("plan", "fitted") if r % 2 == 0 else ("fitted", "plan")):
-            t0 = time.perf_counter()
-            for b, p in zip(device, schemes[name]):
-                state, m = step_fn(state, b, pack=p)
+        for i, b in enumerate(device):
+            t = {}
+            for name in (("plan", "fitted") if (r + i) % 2 == 0 else ("fitted", "plan")):
+                t0 = time.perf_counter()
+                state, m = step_fn(state, b, pack=schemes[name][i])
                 jax.device_get(m)
-            times[name].append((time.perf_counter() - t0) / len(device))
-        print(f"round {r + 1}: plan {times['plan'][-1]:.3f} s, fitted {times['fitted'][-1]:.3f} s", file=sys.stderr)
-    ratios = [p / f for p, f in zip(times["plan"], times["fitted"])]
+                t[name] = time.perf_counter() - t0
+            pairs.append(t["plan"] / t["fitted"])
+            for name in schemes:
+                times[name].append(t[name])
+        print(f"round {r + 1}: plan {statistics.median(times['plan'][-len(device):]):.3f} s, fitted "
+              f"{statistics.median(times['fitted'][-len(device):]):.3f} s", file=sys.stderr)
+    ratios = pairs
     shapes = sorted({_shape(b) for b in timed})
     out = dict(config=args.config, overrides=args.overrides, batch_size=tc.batch_size,
                devices=int(mesh.devices.size), microbatches=tc.batch_size // (tc.microbatch_size or tc.batch_size),
@@ -96,9 +103,10 @@ def main(argv=None) -> int:
                budgets={str(s): dict(plan=[list(p) for p in plan.planned(s) if p is not None],
                                      fitted=[list(p) for p in needs[s] if p is not None]) for s in shapes},
                plan_s=statistics.median(times["plan"]), fitted_s=statistics.median(times["fitted"]),
-               ratio=statistics.median(ratios), ratio_range=[min(ratios), max(ratios)], rounds_s=times,
+               ratio=statistics.median(ratios), ratio_quartiles=[float(q) for q in statistics.quantiles(ratios, n=4)],
+               steps_s=times,
                commit=git_commit(), date=time.strftime("%Y-%m-%d"))
-    print(json.dumps({k: out[k] for k in ("budgets", "plan_s", "fitted_s", "ratio", "ratio_range")}, indent=1))
+    print(json.dumps({k: out[k] for k in ("budgets", "plan_s", "fitted_s", "ratio", "ratio_quartiles")}, indent=1))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     return 0

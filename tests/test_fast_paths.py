@@ -178,8 +178,8 @@ def _vectorized_scenes(n: int, seed: int = 0):
 @pytest.mark.parametrize("groups, microbatches, rows", [(2, 2, True), (1, 1, False)])
 def test_pack_plan_gives_each_batch_shape_one_budget_that_holds_its_batches(groups, microbatches, rows):
     # the training pipeline's batches over 3 epochs (balanced when there are several groups):
-    # every batch of a shape gets that shape's budget, which holds its need, is at least the
-    # mean group's count and at most the padded group
+    # every batch of a shape gets that shape's budget, which holds its real counts and is at
+    # most the padded group and the most that any group of k scenes can hold
     from adapt_jax.data import BucketSpec, PrefetchIterator
     from adapt_jax.data.batching import scene_counts
     from adapt_jax.input_pipeline import PackPlan
@@ -190,22 +190,22 @@ def test_pack_plan_gives_each_batch_shape_one_budget_that_holds_its_batches(grou
     balance = step.slot_groups(B)
     plan = PackPlan.of(ds, spec, step, B, balanced=balance is not None)
     planned = step.with_plan(plan)
-    mean = np.mean([scene_counts(vs) for vs in ds], axis=0) * B / (groups * microbatches)
+    k = B // (groups * microbatches)  # scenes per group; the most any group can hold:
+    worst = -np.sort(-np.stack([scene_counts(vs) for vs in ds]), axis=0)[:k].sum(axis=0)
     seen: dict = {}
     with PrefetchIterator(ds, B, spec, seed=1, drop_last=True, epochs=3, balance=balance) as it:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # no batch above its budget
             for batch in it:
-                got, need = planned(batch), PackBudget.of(batch, groups, microbatches, rows)
+                got, need = planned(batch), PackBudget.of(batch, groups, microbatches, rows, rounded=False)
                 shape = batch.shape
                 key = (shape["A"], shape["Va"], shape["L"], shape["Vl"])
                 assert seen.setdefault(key, got) == got
                 got, need = [g for g in got if g is not None], [n for n in need if n is not None]
                 assert all(n[1] <= g[1] for n, g in zip(need, got)) and len(got) == (4 if rows else 2)
                 dense = np.array([shape["A"] * shape["Va"], shape["L"] * shape["Vl"], shape["A"], shape["L"]])
-                dense = dense * B // (groups * microbatches)
                 n = np.array([g[1] for g in got])
-                assert np.all(n <= dense[:len(n)]) and np.all((n >= mean[:len(n)]) | (n == dense[:len(n)]))
+                assert np.all(n <= np.minimum(dense * k, worst)[:len(n)])
                 assert all(g[0] == groups for g in got)
     assert seen
     assert PackPlan.of(ds, spec, PackedStep(lambda b, pack: pack, enabled=False), B) is None
@@ -222,7 +222,7 @@ def test_a_batch_above_its_planned_budget_runs_with_its_own_need_and_warns_once(
     plan = dataclasses.replace(PackPlan.of(ds, BucketSpec(), step, 4), margin=-3.0)  # budgets below the mean
     batch = collate(sorted(ds, key=lambda vs: -int(vs.agent_vector_mask.sum()))[:4], BucketSpec())
     need = PackBudget.of(batch)
-    with pytest.warns(UserWarning, match="planned from the dataset"):
+    with pytest.warns(UserWarning, match="above the pack budgets .* planned from the dataset"):
         got = step.with_plan(plan)(batch)
     shape = batch.shape
     assert got == need.merge(plan.planned((shape["A"], shape["Va"], shape["L"], shape["Vl"])))

@@ -259,16 +259,18 @@ def batches(
     by_bucket: bool = False,
     drop_last: bool = False,
     with_scenes: bool = False,
+    narrow: bool = False,
 ) -> Iterator[BatchItem]:
     """Batches of `batch_size` scenes (the last one padded with empty scenes unless
     `drop_last`). `by_bucket`: group scenes of the same bucket shape (`Bucketer`) instead
     of taking them in order. `with_scenes`: yield (batch, scenes), e.g. to map
-    predictions back with each scene's origin/rotation."""
+    predictions back with each scene's origin/rotation. `narrow`: narrow batches
+    (`collate(..., narrow=True)`)."""
     if by_bucket and spec is None:
         spec = BucketSpec()  # the grouping's buckets are also the padding
 
     def emit(group: list[VectorizedScene]) -> BatchItem:
-        batch = collate(group, spec, batch_size)
+        batch = collate(group, spec, batch_size, narrow)
         return (batch, group) if with_scenes else batch
 
     if by_bucket:

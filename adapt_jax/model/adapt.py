@@ -82,16 +82,19 @@ class PackBudget(NamedTuple):
     lane_rows: Optional[Pack] = None
 
     @classmethod
-    def of(cls, batch: Batch, groups: int = 1, microbatches: int = 1, rows: bool = False) -> "PackBudget":
+    def of(cls, batch: Batch, groups: int = 1, microbatches: int = 1, rows: bool = False,
+           rounded: bool = True) -> "PackBudget":
         """From a host (numpy) batch; `groups` = the number of devices the batch is split on,
         `microbatches` = the number of slices a train step accumulates gradients over; `rows`:
-        also the interaction's row budgets (used by the C++ kernels)."""
-        vectors = (pack_budget(batch.agent_vector_mask, groups, microbatches),
-                   pack_budget(batch.lane_vector_mask, groups, microbatches))
+        also the interaction's row budgets (used by the C++ kernels); `rounded=False`: the
+        exact counts (`pack_budget`)."""
+        def of(mask):
+            return pack_budget(mask, groups, microbatches, rounded)
+
+        vectors = (of(batch.agent_vector_mask), of(batch.lane_vector_mask))
         if not rows:
             return cls(*vectors)
-        return cls(*vectors, pack_budget(np.asarray(batch.agent_mask)[..., None], groups, microbatches),
-                   pack_budget(np.asarray(batch.lane_mask)[..., None], groups, microbatches))
+        return cls(*vectors, of(np.asarray(batch.agent_mask)[..., None]), of(np.asarray(batch.lane_mask)[..., None]))
 
     def per_device(self) -> "PackBudget":
         """The budget of one device's rows (one group), for code under `jax.shard_map`."""
@@ -128,8 +131,9 @@ class PackedStep:
     def pack_for(self, batch: Batch) -> Optional[PackBudget]:
         if not self.enabled:
             return None
-        need = PackBudget.of(batch, self.groups, self.microbatches, self.rows)
-        return need if self.plan is None else self.plan.budget(batch, need)
+        if self.plan is not None:
+            return self.plan.budget(batch)
+        return PackBudget.of(batch, self.groups, self.microbatches, self.rows)
 
     def slot_groups(self, batch_size: int) -> Optional[np.ndarray]:
         """(B,) the pack group of each slot of a batch (`subgraph.slot_groups`), for

@@ -70,9 +70,10 @@ def slot_groups(batch_size: int, groups: int = 1, microbatches: int = 1) -> np.n
     return (i % M) * G + i // (B // G)
 
 
-def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1) -> Pack:
+def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1, rounded: bool = True) -> Pack:
     """(G, n) for a host mask (B, P, V): n = the largest group's real-vector count, rounded
-    up with `round_up_budget` (never above the group's dense size P·V·B/G). With
+    up with `round_up_budget` unless not `rounded` (never above the group's dense size
+    P·V·B/G). With
     `microbatches` M the model sees M microbatches of B/M scenes (scene i·M + j in microbatch
     j, see train.split_microbatches), each split into G groups: n holds every one."""
     m = np.asarray(vector_mask)
@@ -83,7 +84,7 @@ def pack_budget(vector_mask: np.ndarray, groups: int = 1, microbatches: int = 1)
     m = np.swapaxes(m.reshape(B // microbatches, microbatches, *m.shape[1:]), 0, 1)
     per_group = m.reshape(groups * microbatches, -1)
     n = int(per_group.sum(axis=1).max())
-    return groups, min(round_up_budget(n), per_group.shape[1])
+    return groups, min(round_up_budget(n) if rounded else n, per_group.shape[1])
 
 
 def held_columns(width: int, columns: Optional[tuple[int, int]]) -> tuple[int, int]:

@@ -78,7 +78,8 @@ def dots(_args) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     one, _ = _train_call(bm, js, 16)
     scene = bm.argoverse_like_scene(np.random.default_rng(1), 20, 150)
-    forward = js._forward_compiled(js.put(bm.make_batch([scene])))[0]
+    batch, step = bm.make_batch([scene]), js._predictor(1)  # the one-scene predictor's program
+    forward = step.fn.lower({"params": js.params}, batch, step.pack_for(batch)).compile()
     for name, text in (("train_b16", one.compiled.as_text()), ("predict_b1", forward.as_text())):
         found = _parse_dots(text)
         (OUT / f"{name}.dots.json").write_text(json.dumps(found))
