@@ -19,9 +19,9 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from adapt_jax import inference
 from adapt_jax.batch import Batch
 from adapt_jax.data.vectorize import A_PRE_X, A_TIME, A_X
-from adapt_jax import inference
 from adapt_jax.loss import adapt_loss, loss_mask, scored_mask
 from adapt_jax.metrics import Accumulator, constant_velocity, joint_metrics_np
 from adapt_jax.model.adapt import ADAPT, PackBudget, PackedStep
@@ -203,10 +203,12 @@ def evaluate(
     put=None,
     max_batches: Optional[int] = None,
     num_examples: int = 0,
+    plan=None,
 ) -> EvalResult:
     """Runs `eval_step` (from `make_eval_step`) over `batches`: numpy `Batch`es, or
     (batch, scenes) pairs (then examples carry the scene names). `put(batch)` places a
-    batch on the devices (e.g. sharded); `num_examples` real scenes are kept for plots."""
+    batch on the devices (e.g. sharded); `num_examples` real scenes are kept for plots;
+    `plan` (`input_pipeline.PackPlan`): the packing budgets of the batches."""
     model_set, cv_set = MetricSet(multi_agent), MetricSet(multi_agent)
     loss_sum, n_sum = 0.0, 0.0
     examples: list[Example] = []
@@ -215,7 +217,9 @@ def evaluate(
             break
         batch, scenes = item if isinstance(item, tuple) else (item, None)
         on_device = put(batch) if put else batch
-        if isinstance(eval_step, PackedStep):  # the budget from the host copy
+        if plan is not None:
+            out = jax.device_get(eval_step(variables, on_device, pack=plan.budget(batch)))
+        elif isinstance(eval_step, PackedStep):  # the budget from the host copy
             out = jax.device_get(eval_step(variables, on_device, pack=eval_step.pack_for(batch)))
         else:
             out = jax.device_get(eval_step(variables, on_device))

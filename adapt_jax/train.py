@@ -455,8 +455,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     prior = dict(wall_s=0.0, data_prep_s=0.0)  # what earlier processes of a resumed run spent
     window: list[dict] = []  # training metrics since the last log record
     # the packing budgets, one per batch shape, from the datasets (the same on resume)
-    step_fn = step_fn.with_plan(PackPlan.of(train_ds, spec, step_fn, tc.batch_size, balanced=balance is not None))
-    eval_step = eval_step.with_plan(PackPlan.of(val_ds, spec, eval_step, tc.batch_size))
+    train_plan = PackPlan.of(train_ds, spec, step_fn, tc.batch_size, balanced=balance is not None)
+    eval_plan = PackPlan.of(val_ds, spec, eval_step, tc.batch_size)
     if resuming:
         say(f"resuming from step {ckpt.latest_step()} of {tc.num_steps} in {workdir}")
         state, meta = ckpt.restore(state)
@@ -475,7 +475,7 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
     def run_eval(max_batches: Optional[int], num_examples: int = 0) -> EvalResult:
         with eval_batches(val_ds, tc.batch_size, spec, narrow) as batches:
             return evaluate(eval_step, {"params": state.params}, batches, multi_agent=tc.multi_agent,
-                            put=put, max_batches=max_batches, num_examples=num_examples)
+                            put=put, max_batches=max_batches, num_examples=num_examples, plan=eval_plan)
 
     step = int(state.step)
     start_step, t_start = step, time.perf_counter()
@@ -523,7 +523,8 @@ def train(cfg: Config, workdir, *, progress: bool = True, stop_after: Optional[i
             t0 = time.perf_counter()
             host_batch = next(it)
             t1 = time.perf_counter()
-            state, m = step_fn(state, put(host_batch), pack=step_fn.pack_for(host_batch))
+            pack = train_plan.budget(host_batch) if train_plan is not None else step_fn.pack_for(host_batch)
+            state, m = step_fn(state, put(host_batch), pack=pack)
             m = jax.device_get(m)
             t2 = time.perf_counter()
             if step == start_step:  # the first step of a process compiles
