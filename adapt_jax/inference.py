@@ -33,7 +33,7 @@ def fused_unsupported(cfg: ModelConfig) -> Optional[str]:
     if cfg.interaction_order != "iterative" or cfg.depth > MAX_FUSED_DEPTH:
         return f"the interaction call runs the iterative order up to depth {MAX_FUSED_DEPTH}"
     if not cfg.refinement or 2 * cfg.num_modes > MAX_FUSED_OUTPUTS or cfg.num_future < 2:
-        return "the decoder call needs refinement, at most 32 modes and 2 future steps"
+        return "the decoder call needs refinement, at most 32 modes and at least 2 future steps"
     return ops.status()
 
 
