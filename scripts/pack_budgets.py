@@ -12,7 +12,6 @@ per-batch ratios with its quartiles.
 """
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import statistics
@@ -29,13 +28,10 @@ set_host_devices()  # as the command line: before JAX starts
 
 import jax  # noqa: E402
 
-from adapt_jax.config import load_config  # noqa: E402
-from adapt_jax.data import PrefetchIterator  # noqa: E402
-from adapt_jax.input_pipeline import PackPlan  # noqa: E402
-from adapt_jax.model.adapt import PackBudget, resolve_cpu_kernels  # noqa: E402
+import loop_setup  # noqa: E402  (scripts/loop_setup.py)
+from adapt_jax.model.adapt import PackBudget  # noqa: E402
 from adapt_jax.run_log import git_commit  # noqa: E402
-from adapt_jax.train import (_step_key, batch_putter, bucket_spec, build_datasets, compiled_steps,  # noqa: E402
-                             init_state, make_augment, make_mesh, reads_narrow)
+from adapt_jax.train import batch_putter, init_state  # noqa: E402
 
 
 def _shape(batch) -> tuple:
@@ -44,28 +40,16 @@ def _shape(batch) -> tuple:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default="interaction", help="config name or file (default: interaction)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override, as for adapt-jax train")
+    ap = loop_setup.parser(__doc__)
     ap.add_argument("--batches", type=int, default=20, help="timed steps per round (default 20)")
     ap.add_argument("--fit", type=int, default=64, help="batches the fitted budget holds (default 64)")
     ap.add_argument("--rounds", type=int, default=5, help="passes over the batches (default 5)")
     ap.add_argument("--out", help="write the result as JSON here")
     args = ap.parse_args(argv)
 
-    cfg = load_config(args.config, args.overrides)
-    tc, dc = cfg.train, cfg.data
-    mesh = make_mesh()
-    train_ds, _ = build_datasets(dc, progress=True)
-    model_cfg, _ = resolve_cpu_kernels(cfg.model)
-    steps = compiled_steps(model_cfg, _step_key(tc), mesh)
-    balance = steps.train_step.slot_groups(tc.batch_size)
-    plan = PackPlan.of(train_ds, bucket_spec(dc), steps.train_step, tc.batch_size, balanced=balance is not None)
-    step_fn = steps.train_step.with_plan(plan)
-    with PrefetchIterator(train_ds, tc.batch_size, bucket_spec(dc), seed=tc.seed, shuffle=True, drop_last=True,
-                          augment=make_augment(dc), prefetch=dc.prefetch, balance=balance,
-                          narrow=reads_narrow(cfg.model)) as it:
+    run = loop_setup.setup(args)
+    tc, mesh, steps, step_fn, plan, model_cfg = run.cfg.train, run.mesh, run.steps, run.step_fn, run.plan, run.model_cfg
+    with run.iterator() as it:
         host = [next(it) for _ in range(max(args.fit, args.batches))]
     needs: dict[tuple, PackBudget] = {}
     for b in host[: args.fit]:

@@ -13,7 +13,6 @@ and compiled programs are the same. Reports per-step medians over rounds and the
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -29,40 +28,22 @@ set_host_devices()  # as the command line: before JAX starts
 
 import jax  # noqa: E402
 
-from adapt_jax.config import load_config  # noqa: E402
-from adapt_jax.data import PrefetchIterator  # noqa: E402
-from adapt_jax.input_pipeline import PackPlan  # noqa: E402
-from adapt_jax.model.adapt import resolve_cpu_kernels  # noqa: E402
-from adapt_jax.train import (_step_key, batch_putter, bucket_spec, build_datasets, compiled_steps,  # noqa: E402
-                             init_state, make_augment, make_mesh, reads_narrow)
+import loop_setup  # noqa: E402  (scripts/loop_setup.py)
+from adapt_jax.train import batch_putter, init_state  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default="interaction", help="config name or file (default: interaction)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override, as for adapt-jax train")
+    ap = loop_setup.parser(__doc__)
     ap.add_argument("--batches", type=int, default=40, help="steps per round (default 40)")
     ap.add_argument("--rounds", type=int, default=5, help="rounds of each (default 5)")
     ap.add_argument("--out", help="write the result as JSON here")
     args = ap.parse_args(argv)
 
-    cfg = load_config(args.config, args.overrides)
-    tc, dc = cfg.train, cfg.data
-    mesh = make_mesh()
-    train_ds, _ = build_datasets(dc, progress=True)
-    model_cfg, off = resolve_cpu_kernels(cfg.model)
-    steps = compiled_steps(model_cfg, _step_key(tc), mesh)
-    balance = steps.train_step.slot_groups(tc.batch_size)
-    plan = PackPlan.of(train_ds, bucket_spec(dc), steps.train_step, tc.batch_size, balanced=balance is not None)
-    step_fn = steps.train_step.with_plan(plan)  # the loop's budgets
+    run = loop_setup.setup(args)
+    tc, mesh, steps, step_fn, iterator = run.cfg.train, run.mesh, run.steps, run.step_fn, run.iterator
+    model_cfg = run.model_cfg
     state = init_state(steps.model, steps.tx, tc.seed, mesh, steps.init)
     put = batch_putter(mesh)
-
-    def iterator():
-        return PrefetchIterator(train_ds, tc.batch_size, bucket_spec(dc), seed=tc.seed, shuffle=True,
-                                drop_last=True, augment=make_augment(dc), prefetch=dc.prefetch,
-                                balance=balance, narrow=reads_narrow(cfg.model))
 
     with iterator() as it:  # batch 0 starts the loop untimed; batches 1..N are timed
         host = [next(it) for _ in range(args.batches + 1)]
